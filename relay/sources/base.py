@@ -1,0 +1,71 @@
+"""What every source is and what it talks to.
+
+A source runs as one task (``await source.run(sink)``) until it is cancelled or its input
+ends. It stamps the arrival time of each frame at the edge (``time.time()`` as soon as the
+bytes are read) and hands frames to the sink synchronously; it never waits for
+subscribers.
+"""
+
+from __future__ import annotations
+
+import abc
+from enum import StrEnum
+from typing import Literal, Protocol
+
+from relay.coords import Export
+from relay.model import Frame
+from relay.skeleton import SkeletonVariant
+
+Wire = Literal["binary", "text"]
+
+
+class SourceState(StrEnum):
+    """The source's state as subscribers see it (subscriber-api.md section 2.3)."""
+
+    LIVE = "live"
+    STALE = "stale"
+    RECONNECTING = "reconnecting"
+    ENDED = "ended"
+
+
+class IngestSink(Protocol):
+    """What a source feeds: the hub."""
+
+    def publish(
+        self, frame: Frame, raw: bytes, t: float, wire: Wire, seq: int | None = None
+    ) -> None:
+        """A decoded frame, its exact bytes, its arrival time (Unix s), their wire form.
+
+        ``seq`` is given only by a source that relays another relay's frames (NATS), so
+        that the edge's subscribers see the ingest relay's sequence numbers."""
+
+    def set_source_state(self, state: SourceState, detail: str = "") -> None:
+        """The source connected, lost its input, is reconnecting, or ended."""
+
+    def bytes_discarded(self, count: int, reason: str) -> None:
+        """The decoder threw away a bad run of bytes."""
+
+
+class Source(abc.ABC):
+    """An input of Calc frames."""
+
+    kind: str = "source"
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        export: Export | None = None,
+        skeleton: SkeletonVariant = "axis-neuron",
+    ) -> None:
+        self.url = url
+        self.export = export or Export()
+        self.skeleton = skeleton
+
+    @abc.abstractmethod
+    async def run(self, sink: IngestSink) -> None:
+        """Feed ``sink`` until cancelled or the input ends (then state ENDED)."""
+
+    def statistics(self) -> dict[str, object]:
+        """A snapshot for /api/status: kind, url, reconnects, bytes in, ..."""
+        return {"kind": self.kind, "url": self.url}
