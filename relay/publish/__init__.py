@@ -1,0 +1,1 @@
+"""Publishing adapters: WebSocket (with the HTTP routes), TCP listeners, NATS."""
