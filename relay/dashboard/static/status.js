@@ -1,0 +1,104 @@
+// The relay's own view of itself: /api/status (subscriber-api.md section 4), polled,
+// shown as the source's numbers and a table of every subscriber.
+
+const POLL_MS = 1500;
+const $ = (id) => document.getElementById(id);
+
+function esc(s) {
+  return String(s).replace(/[&<>"']/g, (c) => `&#${c.charCodeAt(0)};`);
+}
+
+function cell(value) {
+  if (value === null || value === undefined) return "";
+  if (typeof value === "number") {
+    if (Number.isInteger(value)) return String(value);
+    return Math.abs(value) >= 100 ? value.toFixed(0) : value.toPrecision(3);
+  }
+  if (Array.isArray(value)) return value.map(cell).join(",");
+  if (typeof value === "object") {
+    return Object.entries(value)
+      .filter(([, v]) => v !== null && v !== undefined && v !== "")
+      .map(([k, v]) => `${k}=${cell(v)}`)
+      .join(" ");
+  }
+  return String(value);
+}
+
+/** The subscriber list wherever the status document keeps it. */
+function subscribersOf(status) {
+  if (!status || typeof status !== "object") return [];
+  for (const candidate of [status.subscribers, status.hub && status.hub.subscribers]) {
+    if (Array.isArray(candidate)) return candidate;
+    if (candidate && typeof candidate === "object") {
+      return Object.entries(candidate).map(([id, s]) => ({ id, ...s }));
+    }
+  }
+  return [];
+}
+
+export class StatusPoller {
+  constructor({ token }) {
+    this.token = token;
+    this.last = null;
+    this.polls = 0;
+    this.failures = 0;
+    this.timer = null;
+  }
+
+  start() {
+    this._poll();
+  }
+
+  async _poll() {
+    const url = new URL("api/status", window.location.href);
+    const headers = this.token ? { Authorization: `Bearer ${this.token}` } : {};
+    try {
+      const response = await fetch(url, { headers, cache: "no-store" });
+      if (!response.ok) throw new Error(`${response.status} ${response.statusText}`);
+      this.last = await response.json();
+      this.polls += 1;
+      this.failures = 0;
+      this._render();
+      this._error(null);
+    } catch (err) {
+      this.failures += 1;
+      this._error(`/api/status: ${err.message || err}`);
+    }
+    // Back off while the relay is away, so a restart does not flood the console.
+    const delay = this.failures ? Math.min(POLL_MS * 2 ** this.failures, 8000) : POLL_MS;
+    this.timer = setTimeout(() => this._poll(), delay);
+  }
+
+  _error(message) {
+    const el = $("status-error");
+    el.hidden = message === null;
+    el.textContent = message ?? "";
+  }
+
+  _render() {
+    const s = this.last || {};
+    const source = s.source && typeof s.source === "object" ? s.source : {};
+    const parts = Object.entries(source).map(
+      ([k, v]) => `<span class="kv"><span class="k">${esc(k)}</span> ${esc(cell(v))}</span>`,
+    );
+    if (s.ring && typeof s.ring === "object") {
+      parts.push(`<span class="kv"><span class="k">ring</span> ${esc(cell(s.ring))}</span>`);
+    }
+    $("relay-source").innerHTML = parts.join(" ");
+    const subs = subscribersOf(s);
+    const columns = [];
+    for (const sub of subs) {
+      for (const key of Object.keys(sub)) if (!columns.includes(key)) columns.push(key);
+    }
+    const table = $("subscribers");
+    table.querySelector("thead").innerHTML = subs.length
+      ? `<tr>${columns.map((c) => `<th>${esc(c)}</th>`).join("")}</tr>`
+      : "";
+    table.querySelector("tbody").innerHTML = subs.length
+      ? subs
+          .map((sub) => `<tr>${columns.map((c) => `<td>${esc(cell(sub[c]))}</td>`).join("")}</tr>`)
+          .join("")
+      : `<tr><td class="note">no subscribers listed</td></tr>`;
+    table.dataset.count = String(subs.length);
+  }
+}
