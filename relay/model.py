@@ -90,6 +90,9 @@ class Frame:
     """The exact 32 name bytes of a decoded binary header (None: NUL-pad ``name``)."""
     reserved: bytes = field(default=bytes(12))
     """The 12 reserved header bytes at offset 50 (calc-stream.md section 2)."""
+    extra: bytes = b""
+    """Trailing payload bytes of a configured extra layout (floats after the bones and
+    contacts), kept verbatim so that the binary encoder rebuilds the exact frame."""
 
     @property
     def n_bones(self) -> int:
@@ -108,6 +111,7 @@ class Frame:
             contact_placement=self.contact_placement,
             name_field=self.name_field,
             reserved=self.reserved,
+            extra=self.extra,
         )
 
 

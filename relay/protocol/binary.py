@@ -1,17 +1,81 @@
-"""Binary Calc frames (calc-stream.md sections 2-3): decoder and exact encoder."""
+"""Binary Calc frames (calc-stream.md sections 2-3): decoder and exact encoder.
+
+The decoder is sans-I/O: ``receive_data()`` / ``receive_eof()`` take bytes, and
+``events_received()`` hands back ``FrameReceived`` and ``BytesDiscarded`` in stream order.
+
+Rules, in the order the decoder applies them:
+
+1. A header is a start token at +0 and the *matching* end token at +62 (section 2: both
+   pairs ``0x88FF/0x99FF`` and ``0xDDFF/0xEEFF`` are accepted). Only then is DataCount
+   read, and it must name a layout: ``16 * n + 2`` for a configured bone count, or a
+   configured extra layout; 0 or one above the ceiling never does (section 2-3).
+2. A ``0xDDFF`` header with a BVH count (180, 186, 354, 360; u16 count plus two flag
+   bytes, section 8) is a BVH frame: its bytes are discarded with reason ``bvh``.
+3. A valid header that has another valid header starting inside its claimed length is
+   a truncated frame: only the bytes up to the inner header are discarded.
+4. A complete frame must be plausible: every float finite, every quaternion (floats 6-9
+   of each bone, section 3) of unit norm within a tolerance. A decoder trusting DataCount
+   alone lets truncated frames through (performance.md).
+5. Anything else is garbage; scanning resumes at the next start token, byte by byte as
+   Noitom's reader does. Adjacent discarded bytes form one run and one
+   ``BytesDiscarded(count, reason)``; the reason is the cause of the run's first byte.
+
+Clean streams take a fast path: frames whose successor is already buffered and starts
+with a valid header are checked together, with one vectorised plausibility check per
+batch; only a frame that breaks the pattern is re-examined byte by byte.
+"""
 
 from __future__ import annotations
 
+import re
 import struct
+from collections.abc import Iterable, Mapping
+from typing import Any, Literal
 
 import numpy as np
+from numpy.typing import NDArray
 
-from relay.model import Frame
+from relay.model import ContactPlacement, FloatArray, Frame, Tokens
+from relay.protocol.events import BytesDiscarded, Event, FrameReceived
 
 HEADER = struct.Struct("<H4BII32sI12sH")
 """start token, version (build, revision, minor, major), DataCount, avatar index,
 name, frame index, reserved, end token: 64 bytes, little-endian, packed."""
 assert HEADER.size == 64
+
+_U32 = struct.Struct("<I")
+_U16 = struct.Struct("<H")
+
+CALC_START, CALC_END = Tokens.CALC.value
+GUIDE_START, GUIDE_END = Tokens.GUIDE.value
+_END_FOR_START = {CALC_START: CALC_END, GUIDE_START: GUIDE_END}
+_TOKENS = {CALC_START: Tokens.CALC, GUIDE_START: Tokens.GUIDE}
+BVH_COUNTS = frozenset((180, 186, 354, 360))
+"""DataCounts of BVH-stream frames (calc-stream.md section 8)."""
+_BVH_FLAGS = frozenset((0, 1, 0x100, 0x101))
+# The two flag bytes after the newer BVH header's u16 count, read as the high half of a
+# u32 (section 8): "with displacement" (byte 8) and "with reference" (byte 9), 0 or 1.
+
+# Any start token on the wire, little-endian: FF 88 (Calc) or FF DD (guide / BVH).
+_START_RE = re.compile(rb"\xff[\x88\xdd]")
+
+ContactsOption = Literal["auto", "after-body", "end"]
+
+GARBAGE = "garbage"
+BAD_COUNT = "bad-count"
+TRUNCATED = "truncated"
+IMPLAUSIBLE = "implausible"
+BVH = "bvh"
+REASONS = (GARBAGE, BAD_COUNT, TRUNCATED, IMPLAUSIBLE, BVH)
+
+_CALC = 1
+_BVH = 2
+_BAD = 3
+
+DEFAULT_MAX_DATA_COUNT = 4096
+DEFAULT_MAX_BUFFER = 256 * 1024
+DEFAULT_MAX_RUN = 1 << 20
+DEFAULT_QUAT_TOLERANCE = 0.02
 
 
 def encode_frame(frame: Frame) -> bytes:
@@ -20,6 +84,7 @@ def encode_frame(frame: Frame) -> bytes:
     n = data.shape[0]
     contacts = np.asarray(frame.contacts, dtype="<f4").tobytes()
     body = data.tobytes()
+    # calc-stream.md section 3: contacts after bone 21 ("after-body") or at the very end.
     if n > 21 and frame.contact_placement == "after-body":
         cut = 21 * 16 * 4
         payload = body[:cut] + contacts + body[cut:]
@@ -35,11 +100,450 @@ def encode_frame(frame: Frame) -> bytes:
         revision,
         minor,
         major,
-        n * 16 + 2,
+        n * 16 + 2 + len(frame.extra) // 4,
         frame.avatar,
         name,
         frame.frame_index,
         frame.reserved,
         frame.tokens.end,
     )
-    return header + payload
+    return header + payload + frame.extra
+
+
+class _Layout:
+    """What a DataCount means: bones, where contacts sit, where quaternions are."""
+
+    __slots__ = ("contact_at", "count", "data_cols", "extra", "n", "quat_cols")
+
+    def __init__(self, count: int, n: int) -> None:
+        self.count = count
+        self.n = n
+        self.extra = count - 16 * n - 2
+        # Per placement: float index of contactL in the payload, the payload columns of
+        # the (n, 16) bone data, and the columns of the n quaternions (floats 6-9).
+        self.contact_at: dict[ContactPlacement, int] = {}
+        self.data_cols: dict[ContactPlacement, NDArray[np.intp]] = {}
+        self.quat_cols: dict[ContactPlacement, NDArray[np.intp]] = {}
+        for placement in ("after-body", "end"):
+            pl: ContactPlacement = placement
+            at = 21 * 16 if (n > 21 and pl == "after-body") else n * 16
+            cols = np.arange(16 * n, dtype=np.intp)
+            cols[cols >= at] += 2
+            self.contact_at[pl] = at
+            self.data_cols[pl] = cols
+            self.quat_cols[pl] = cols.reshape(n, 16)[:, 6:10].reshape(-1).copy()
+
+    @property
+    def has_placement(self) -> bool:
+        """Only a payload with more than 21 bones has two possible contact places."""
+        return self.n > 21
+
+
+class BinaryDecoder:
+    """Sans-I/O decoder of the binary Calc stream (calc-stream.md sections 2-3).
+
+    ``contacts``: ``"auto"`` detects the contact placement of >21-bone frames from the
+    quaternion norms of the first frames; ``"after-body"`` or ``"end"`` forces it.
+    ``bone_counts``: accepted ``n`` for DataCount ``16 n + 2``. ``extra_layouts``: more
+    accepted DataCounts, mapped to their bone count; the floats after the bones and the
+    contacts are kept in ``Frame.extra``. ``max_data_count``: the ceiling on DataCount.
+    ``max_buffer``: hard cap on buffered bytes (input is consumed in pieces so that the
+    working buffer never holds more). ``max_run``: a bad run longer than this is reported
+    in pieces of this size, so that a source sending only noise is still visible.
+    """
+
+    def __init__(
+        self,
+        *,
+        contacts: ContactsOption = "auto",
+        bone_counts: Iterable[int] = (21, 59),
+        extra_layouts: Mapping[int, int] | None = None,
+        max_data_count: int = DEFAULT_MAX_DATA_COUNT,
+        max_buffer: int = DEFAULT_MAX_BUFFER,
+        quat_tolerance: float = DEFAULT_QUAT_TOLERANCE,
+        max_run: int = DEFAULT_MAX_RUN,
+    ) -> None:
+        if contacts not in ("auto", "after-body", "end"):
+            raise ValueError(f"contacts must be auto, after-body or end, not {contacts!r}")
+        if not quat_tolerance > 0:
+            raise ValueError("quat_tolerance must be > 0")
+        layouts: dict[int, _Layout] = {}
+        for n in bone_counts:
+            if n < 1:
+                raise ValueError(f"bone count must be >= 1, not {n}")
+            layouts[16 * n + 2] = _Layout(16 * n + 2, n)
+        for count, n in (extra_layouts or {}).items():
+            if n < 1 or count < 16 * n + 2:
+                raise ValueError(f"extra layout {count}: needs at least 16*{n}+2 floats")
+            layouts[count] = _Layout(count, n)
+        if not layouts:
+            raise ValueError("no layout accepted: give bone_counts or extra_layouts")
+        too_big = [c for c in layouts if c > max_data_count]
+        if too_big:
+            raise ValueError(f"DataCount {too_big} above max_data_count {max_data_count}")
+        self._max_frame = 64 + 4 * max([*layouts, *BVH_COUNTS])
+        if max_buffer < 2 * self._max_frame + 128:
+            raise ValueError(f"max_buffer must be >= {2 * self._max_frame + 128} bytes")
+        if max_run < 1:
+            raise ValueError("max_run must be >= 1")
+        self._layouts = layouts
+        self._max_count = max_data_count
+        self._max_buffer = max_buffer
+        self._max_run = max_run
+        self._tol = np.float32(quat_tolerance)
+        self._forced = contacts != "auto"
+        self._placement: ContactPlacement | None = None if contacts == "auto" else contacts
+        self._tail = b""
+        self._eof = False
+        self._events: list[Event] = []
+        self._pending_count = 0
+        self._pending_reason = ""
+        self._names: dict[bytes, str] = {}
+        # counters
+        self._frames = 0
+        self._bytes_in = 0
+        self._runs: dict[str, int] = dict.fromkeys(REASONS, 0)
+        self._discarded: dict[str, int] = dict.fromkeys(REASONS, 0)
+        self._resyncs = 0
+        self._peak = 0
+
+    # -- public interface -------------------------------------------------------------
+
+    def receive_data(self, data: bytes | bytearray | memoryview) -> None:
+        """Feed bytes; never raises on bad bytes (calc-stream.md section 2)."""
+        if self._eof:
+            raise RuntimeError("receive_data() after receive_eof()")
+        view = memoryview(data).cast("B")
+        self._bytes_in += len(view)
+        start = 0
+        total = len(view)
+        while start < total:
+            room = self._max_buffer - len(self._tail)
+            piece = view[start : start + room]
+            start += len(piece)
+            if not self._tail and isinstance(data, bytes) and len(piece) == total:
+                buf = data
+            else:
+                buf = self._tail + piece
+            self._peak = max(self._peak, len(buf))
+            pos = self._parse(buf, False)
+            self._tail = buf[pos:]  # compact once per piece
+
+    def receive_eof(self) -> None:
+        """The input ended: what is left is a truncated frame or garbage."""
+        if self._eof:
+            return
+        self._eof = True
+        buf = self._tail
+        pos = self._parse(buf, True)
+        self._tail = b""
+        if pos < len(buf):  # pragma: no cover - _parse consumes everything at EOF
+            self._discard(len(buf) - pos, GARBAGE)
+        self._flush_pending()
+
+    def events_received(self) -> list[Event]:
+        """The events since the previous call, in stream order."""
+        events, self._events = self._events, []
+        return events
+
+    @property
+    def contact_placement(self) -> ContactPlacement | None:
+        """The placement in use: forced, detected, or None while still undetected."""
+        return self._placement
+
+    def stats(self) -> dict[str, object]:
+        """A snapshot of the counters."""
+        return {
+            "frames": self._frames,
+            "bytes_in": self._bytes_in,
+            "discarded_runs": {r: n for r, n in self._runs.items() if n},
+            "discarded_bytes": {r: n for r, n in self._discarded.items() if n},
+            "discarded_runs_total": sum(self._runs.values()),
+            "discarded_bytes_total": sum(self._discarded.values()),
+            "pending_discard_bytes": self._pending_count,
+            "resyncs": self._resyncs,
+            "buffered_bytes": len(self._tail),
+            "buffer_peak": self._peak,
+            "max_buffer": self._max_buffer,
+            "contact_placement": self._placement,
+            "contact_placement_source": (
+                "forced" if self._forced else ("detected" if self._placement else "pending")
+            ),
+        }
+
+    # -- discarding ---------------------------------------------------------------------
+
+    def _discard(self, count: int, reason: str) -> None:
+        if count <= 0:
+            return
+        if self._pending_count == 0:
+            self._pending_reason = reason
+        self._pending_count += count
+        while self._pending_count >= self._max_run:
+            self._emit_discard(self._max_run)
+            self._pending_count -= self._max_run
+
+    def _emit_discard(self, count: int) -> None:
+        reason = self._pending_reason
+        self._events.append(BytesDiscarded(count, reason))
+        self._runs[reason] += 1
+        self._discarded[reason] += count
+
+    def _flush_pending(self) -> None:
+        if self._pending_count:
+            self._emit_discard(self._pending_count)
+            self._pending_count = 0
+            self._resyncs += 0 if self._eof else 1
+
+    # -- headers ------------------------------------------------------------------------
+
+    def _classify(self, start: int, count: int, end: int) -> int:
+        """_CALC, _BVH, _BAD (tokens right, count wrong) or 0 (not a header)."""
+        # section 2: a start token and the matching end token at +62, in either pair.
+        if _END_FOR_START.get(start) != end:
+            return 0
+        # sections 2-3: DataCount must be a configured layout, never 0 or above the cap.
+        if 0 < count <= self._max_count and count in self._layouts:
+            return _CALC
+        # section 8: the BVH stream shares the guide's tokens; u16 count + 2 flag bytes.
+        if start == GUIDE_START and (count & 0xFFFF) in BVH_COUNTS and count >> 16 in _BVH_FLAGS:
+            return _BVH
+        return _BAD
+
+    def _partial_header(self, buf: bytes, q: int, avail: int) -> bool:
+        """Could the incomplete bytes at ``q`` still become a valid header?"""
+        if q + 2 > avail:
+            return buf[q] == 0xFF
+        start = _U16.unpack_from(buf, q)[0]
+        if start not in _END_FOR_START:
+            return False
+        if q + 10 <= avail:
+            count = _U32.unpack_from(buf, q + 6)[0]
+            kind = self._classify(start, count, _END_FOR_START[start])
+            return kind in (_CALC, _BVH)
+        return True
+
+    def _inner_header(self, buf: bytes, lo: int, hi: int, avail: int, eof: bool) -> int:
+        """First valid header starting in ``[lo, hi)``: its position, -1 none, -2 wait."""
+        endpos = min(hi + 1, avail)
+        for m in _START_RE.finditer(buf, lo, endpos):
+            q = m.start()
+            if q >= hi:
+                break
+            if q + 64 <= avail:
+                h = HEADER.unpack_from(buf, q)
+                if self._classify(h[0], h[5], h[10]) in (_CALC, _BVH):
+                    return q
+            elif not eof and self._partial_header(buf, q, avail):
+                return -2
+        # A lone 0xFF as the last buffered byte may be the first half of a start token.
+        if not eof and lo <= avail - 1 < hi and endpos == avail and buf[avail - 1] == 0xFF:
+            return -2
+        return -1
+
+    # -- the cursor loop ----------------------------------------------------------------
+
+    def _parse(self, buf: bytes, eof: bool) -> int:
+        """Decode everything decidable in ``buf``; return the position to keep from."""
+        pos = 0
+        avail = len(buf)
+        unpack = HEADER.unpack_from
+        classify = self._classify
+        layouts = self._layouts
+        while pos < avail:
+            # Fast path: a run of frames, each followed by a valid header (or BVH).
+            run: list[tuple[int, tuple[Any, ...]]] = []
+            p = pos
+            count0 = -1
+            if avail - p >= 64:
+                h = unpack(buf, p)
+                while True:
+                    start, count, end = h[0], h[5], h[10]
+                    if classify(start, count, end) != _CALC:
+                        break
+                    if count0 < 0:
+                        count0 = count
+                    elif count != count0:
+                        break
+                    e = p + 64 + 4 * count
+                    if e + 64 > avail:
+                        break
+                    h2 = unpack(buf, e)
+                    if classify(h2[0], h2[5], h2[10]) not in (_CALC, _BVH):
+                        break
+                    run.append((p, h))
+                    p = e
+                    h = h2
+            if run:
+                failed = self._emit_batch(buf, run, layouts[count0])
+                pos = run[failed][0] if failed >= 0 else p
+                if failed < 0:
+                    continue
+            # Careful path: one decision at ``pos``.
+            nxt = self._step(buf, pos, avail, eof)
+            if nxt < 0:
+                return pos  # wait for more bytes
+            pos = nxt
+        return pos
+
+    def _step(self, buf: bytes, pos: int, avail: int, eof: bool) -> int:
+        """Decide the bytes at ``pos``: the new position, or -1 to wait for more."""
+        if buf[pos] != 0xFF or (pos + 1 < avail and buf[pos + 1] not in (0x88, 0xDD)):
+            # section 2: no start token here; skip to the next one.
+            m = _START_RE.search(buf, pos + 1)
+            q = m.start() if m else (avail - 1 if buf[avail - 1] == 0xFF else avail)
+            q = max(q, pos + 1)
+            self._discard(q - pos, GARBAGE)
+            return q
+        if avail - pos < 64:
+            if eof:
+                self._discard(avail - pos, TRUNCATED)
+                return avail
+            return -1  # a start token: wait for the whole header
+        h = HEADER.unpack_from(buf, pos)
+        start: int = h[0]
+        count: int = h[5]
+        kind = self._classify(start, count, h[10])
+        if kind == 0:
+            self._discard(1, GARBAGE)  # a start token without its end token at +62
+            return pos + 1
+        if kind == _BAD:
+            self._discard(1, BAD_COUNT)  # sections 2-3: absurd DataCount, resync
+            return pos + 1
+        length = 4 * (count & 0xFFFF) if kind == _BVH else 4 * count
+        e = pos + 64 + length
+        # section 2: a valid header inside the claimed length means this one is truncated.
+        inner = self._inner_header(buf, pos + 1, e, avail, eof)
+        if inner == -2:
+            return -1
+        if inner >= 0:
+            self._discard(inner - pos, TRUNCATED)
+            return inner
+        if e > avail:
+            if eof:
+                self._discard(avail - pos, TRUNCATED)
+                return avail
+            return -1
+        if kind == _BVH:
+            self._discard(e - pos, BVH)  # section 8: a BVH frame is not Calc
+            return e
+        if self._emit_batch(buf, [(pos, h)], self._layouts[count]) == 0:
+            self._discard(e - pos, IMPLAUSIBLE)
+        return e
+
+    # -- plausibility and frames --------------------------------------------------------
+
+    def _quat_ok(self, pay: FloatArray, cols: NDArray[np.intp], n: int) -> NDArray[np.bool_]:
+        q = pay[:, cols].reshape(len(pay), n, 4)
+        sq = np.einsum("ijk,ijk->ij", q, q)
+        ok: NDArray[np.bool_] = (np.abs(sq - np.float32(1.0)) <= self._tol).all(axis=1)
+        return ok
+
+    def _emit_batch(
+        self, buf: bytes, run: list[tuple[int, tuple[Any, ...]]], layout: _Layout
+    ) -> int:
+        """Check and emit consecutive frames of one layout: index of the first failure."""
+        k = len(run)
+        count = layout.count
+        flen = 64 + 4 * count
+        n = layout.n
+        contiguous = k == 1 or run[-1][0] - run[0][0] == (k - 1) * flen
+        if contiguous:
+            block = np.frombuffer(buf, "<f4", k * (16 + count), run[0][0])
+            pay = block.reshape(k, 16 + count)[:, 16:]
+        else:  # pragma: no cover - runs are contiguous by construction
+            raise AssertionError("non-contiguous run")
+        # section 3 / performance.md: every float finite (a float64 sum is finite iff all
+        # terms are: float32 values cannot overflow it) and unit quaternions.
+        with np.errstate(invalid="ignore", over="ignore"):
+            finite = np.isfinite(np.add.reduce(pay, axis=1, dtype=np.float64))
+        placements: list[ContactPlacement]
+        if not layout.has_placement or self._placement is not None:
+            if self._placement is not None and layout.has_placement:
+                cols = layout.quat_cols[self._placement]
+            else:
+                cols = layout.quat_cols["end"]
+            ok = finite & self._quat_ok(pay, cols, n)
+            good = k if ok.all() else int(np.argmin(ok))
+            placements = [self._placement or "after-body"] * good
+        else:
+            # section 3: detect the placement; only one reading gives unit quaternions.
+            ok_a = finite & self._quat_ok(pay, layout.quat_cols["after-body"], n)
+            ok_e = finite & self._quat_ok(pay, layout.quat_cols["end"], n)
+            placements = []
+            good = k
+            for i in range(k):
+                if self._placement is None:
+                    a, b = bool(ok_a[i]), bool(ok_e[i])
+                    if not (a or b):
+                        good = i
+                        break
+                    if a != b:
+                        self._placement = "after-body" if a else "end"
+                    placements.append(self._placement or "after-body")
+                    continue
+                rest = (ok_a if self._placement == "after-body" else ok_e)[i:]
+                j = k if rest.all() else i + int(np.argmin(rest))
+                placements.extend([self._placement] * (j - i))
+                good = j
+                break
+        if good == 0:
+            return 0
+        self._build(buf, run[:good], layout, pay[:good], placements)
+        return -1 if good == k else good
+
+    def _build(
+        self,
+        buf: bytes,
+        run: list[tuple[int, tuple[Any, ...]]],
+        layout: _Layout,
+        pay: FloatArray,
+        placements: list[ContactPlacement],
+    ) -> None:
+        if self._pending_count:
+            self._flush_pending()
+        n = layout.n
+        flen = 64 + 4 * layout.count
+        nbody = 16 * n
+        extra_at = 64 + 4 * (nbody + 2)
+        events = self._events
+        names = self._names
+        after = None
+        if layout.has_placement and "after-body" in placements:
+            after = pay[:, layout.data_cols["after-body"]].reshape(len(run), n, 16)
+            after.flags.writeable = False
+        contacts_a = pay[:, layout.contact_at["after-body"] : layout.contact_at["after-body"] + 2]
+        contacts_e = pay[:, layout.contact_at["end"] : layout.contact_at["end"] + 2]
+        ca: list[list[float]] = contacts_a.tolist() if layout.has_placement else []
+        ce: list[list[float]] = contacts_e.tolist()
+        for i, (p, h) in enumerate(run):
+            raw = buf[p : p + flen]
+            placement = placements[i]
+            if after is not None and placement == "after-body":
+                data = after[i]
+                c = ca[i]
+            else:
+                data = np.frombuffer(raw, "<f4", nbody, 64).reshape(n, 16)
+                c = ce[i]
+            nf: bytes = h[7]
+            name = names.get(nf)
+            if name is None:
+                if len(names) > 1024:
+                    names.clear()
+                name = nf.split(b"\0", 1)[0].decode("utf-8", "replace")
+                names[nf] = name
+            frame = Frame(
+                h[6],
+                name,
+                h[8],
+                data,
+                (c[0], c[1]),
+                (h[4], h[3], h[2], h[1]),
+                _TOKENS[h[0]],
+                placement,
+                nf,
+                h[9],
+                raw[extra_at:] if layout.extra else b"",
+            )
+            events.append(FrameReceived(frame, raw))
+        self._frames += len(run)
