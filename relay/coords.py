@@ -423,9 +423,11 @@ class Converted:
 
 
 _F32 = np.float32
-_TO_LOCAL = quat.product_tensor(conj_left=True, dtype=_F32)
-_PRODUCT = quat.product_tensor(dtype=_F32)
-_XYZW = [7, 8, 9, 6]
+_TO_LOCAL_T = np.ascontiguousarray(quat.product_tensor(conj_left=True, dtype=_F32).T)
+_PRODUCT_T = np.ascontiguousarray(quat.product_tensor(dtype=_F32).T)
+_ORDER = [0, 1, 2, 3, 4, 5, 7, 8, 9, 6, 10, 11, 12, 13, 14, 15]
+"""Output columns for ``quat=xyzw``."""
+_ORDER_ROWS = [1, 2, 3, 0]
 _WXYZ = [9, 6, 7, 8]
 
 
@@ -518,29 +520,33 @@ class Converter:
             down = np.array([0.0, 0.0, 1.0 if export.gravity == "up" else -1.0])
             bias[10:13] = ka * (c_world @ down)
 
-        self._m = m.astype(_F32)
-        self._m_inv = np.linalg.inv(m).astype(_F32) if not nonlinear else _block_inverse(m)
-        self._bias = bias.astype(_F32) if bias.any() else None
-        self._w = w.reshape(96, 6).astype(_F32) if nonlinear else None
-        self._w_inv = w_inv.reshape(96, 6).astype(_F32) if nonlinear else None
-
         self._to_local = contract.rotations == "local" and not export.local
         self._to_global = contract.rotations == "global" and export.local
+        self._xyzw = contract.quat == "xyzw"
+        self._euler = quat.EulerPlan(contract.euler) if contract.euler is not None else None
+        # Quaternion work happens on a (4, bones) copy, written back in the contract's
+        # order; without it the order is folded into the matrix.
+        self._quat_work = self._to_local or self._to_global or self._euler is not None
+        m_out = m[:, _ORDER] if self._xyzw and not self._quat_work else m
+        self._m = np.ascontiguousarray(m_out, dtype=_F32)
+        self._m_inv = _block_inverse(m)
+        self._bias = bias.astype(_F32) if bias.any() else None
+        self._w_t = np.ascontiguousarray(w.reshape(96, 6).T, dtype=_F32) if nonlinear else None
+        self._w_inv_t = (
+            np.ascontiguousarray(w_inv.reshape(96, 6).T, dtype=_F32) if nonlinear else None
+        )
         parents = np.asarray(skeleton.parents, dtype=np.intp)
         self._n = len(parents)
-        self._roots = np.flatnonzero(parents < 0)
+        roots = np.flatnonzero(parents < 0)
+        self._roots: int | NDArray[np.intp] = int(roots[0]) if len(roots) == 1 else roots
         self._parent_self = np.where(parents < 0, np.arange(self._n), parents)
         self._jumps = _pointer_jumps(parents)
-        self._xyzw = contract.quat == "xyzw"
-        self._euler = contract.euler
         self.is_identity = (
             np.array_equal(m, np.eye(16))
             and self._bias is None
             and not nonlinear
-            and not self._to_local
-            and not self._to_global
+            and not self._quat_work
             and not self._xyzw
-            and self._euler is None
         )
 
     def convert(self, data: NDArray[np.float32]) -> Converted:
@@ -550,20 +556,24 @@ class Converter:
         out: NDArray[np.float32] = data @ self._m
         if self._bias is not None:
             out += self._bias
-        if self._w is not None:
-            q = data[:, 6:10]
-            qq = (q[:, :, None] * q[:, None, :]).reshape(-1, 16)
-            v = data[:, 10:16]
-            out[:, 10:16] += (qq[:, :, None] * v[:, None, :]).reshape(-1, 96) @ self._w
+        if self._w_t is not None:
+            # Sensor <-> world vectors: v' = W (q q v), one trilinear product, computed in
+            # a (rows, bones) layout so that numpy's inner loops run over the bones.
+            src = np.ascontiguousarray(data[:, 6:16].T)
+            q = src[:4]
+            qq = (q[:, None, :] * q[None, :, :]).reshape(16, -1)
+            x = (qq[:, None, :] * src[None, 4:, :]).reshape(96, -1)
+            out[:, 10:16] += (self._w_t @ x).T
+        if not self._quat_work:
+            return Converted(out)
+        qt = np.ascontiguousarray(out[:, 6:10].T)
         if self._to_local or self._to_global:
             self._check_bones(data)
-            q = out[:, 6:10]
-            out[:, 6:10] = self._local(q) if self._to_local else self._global(q)
+            qt = self._local(qt) if self._to_local else self._global(qt)
         euler = None
         if self._euler is not None:
-            euler = quat.to_euler(out[:, 6:10], self._euler).astype(_F32)
-        if self._xyzw:
-            out[:, 6:10] = out[:, _XYZW]
+            euler = np.ascontiguousarray(self._euler.degrees(qt).T, dtype=_F32)
+        out[:, 6:10] = (qt[_ORDER_ROWS] if self._xyzw else qt).T
         return Converted(out, euler)
 
     def invert(self, data: NDArray[np.float32]) -> NDArray[np.float32]:
@@ -576,16 +586,16 @@ class Converter:
             x[:, 6:10] = x[:, _WXYZ]
         if self._to_local or self._to_global:
             self._check_bones(x)
-            q = x[:, 6:10]
-            x[:, 6:10] = self._global(q) if self._to_local else self._local(q)
+            qt = np.ascontiguousarray(x[:, 6:10].T)
+            x[:, 6:10] = (self._global(qt) if self._to_local else self._local(qt)).T
         if self._bias is not None:
             x -= self._bias
         src: NDArray[np.float32] = x @ self._m_inv
-        if self._w_inv is not None:
-            q = src[:, 6:10]
-            qq = (q[:, :, None] * q[:, None, :]).reshape(-1, 16)
-            v = x[:, 10:16]
-            src[:, 10:16] += (qq[:, :, None] * v[:, None, :]).reshape(-1, 96) @ self._w_inv
+        if self._w_inv_t is not None:
+            t = np.ascontiguousarray(np.concatenate([src[:, 6:10], x[:, 10:16]], axis=1).T)
+            qq = (t[:4, None, :] * t[None, :4, :]).reshape(16, -1)
+            v = (qq[:, None, :] * t[None, 4:, :]).reshape(96, -1)
+            src[:, 10:16] += (self._w_inv_t @ v).T
         return src
 
     def _check_bones(self, data: NDArray[np.float32]) -> None:
@@ -594,27 +604,30 @@ class Converter:
                 f"payload has {data.shape[0]} bones, the skeleton {self.skeleton.name} {self._n}"
             )
 
-    def _local(self, q: NDArray[np.float32]) -> NDArray[np.float32]:
-        """``conj(q(parent)) * q(k)``; roots keep their global rotation."""
-        p = q[self._parent_self]
-        out: NDArray[np.float32] = (p[:, :, None] * q[:, None, :]).reshape(-1, 16) @ _TO_LOCAL
-        out[self._roots] = q[self._roots]
+    def _local(self, qt: NDArray[np.float32]) -> NDArray[np.float32]:
+        """``conj(q(parent)) * q(k)`` on ``(4, bones)``; roots keep their global rotation."""
+        p = qt[:, self._parent_self]
+        out: NDArray[np.float32] = _TO_LOCAL_T @ (p[:, None, :] * qt[None, :, :]).reshape(16, -1)
+        out[:, self._roots] = qt[:, self._roots]
         return out
 
-    def _global(self, q: NDArray[np.float32]) -> NDArray[np.float32]:
-        """Compose parent-relative rotations from the roots down (pointer jumping: after
-        step j every bone holds the product over its 2^j nearest ancestors)."""
-        g = np.empty((self._n + 1, 4), dtype=_F32)
-        g[: self._n] = q
-        g[self._n] = quat.IDENTITY
+    def _global(self, qt: NDArray[np.float32]) -> NDArray[np.float32]:
+        """Compose parent-relative rotations from the roots down on ``(4, bones)`` (pointer
+        jumping: after step j every bone holds the product over its 2^j nearest
+        ancestors; column ``bones`` is the identity)."""
+        n = self._n
+        g = np.empty((4, n + 1), dtype=_F32)
+        g[:, :n] = qt
+        g[:, n] = quat.IDENTITY
         for anc in self._jumps:
-            a = g[anc]
-            g[: self._n] = (a[:, :, None] * g[: self._n, None, :]).reshape(-1, 16) @ _PRODUCT
-        return g[: self._n]
+            a = g[:, anc]
+            g[:, :n] = _PRODUCT_T @ (a[:, None, :] * g[None, :, :n]).reshape(16, -1)
+        return g[:, :n]
 
 
 def _block_inverse(m: NDArray[np.float64]) -> NDArray[np.float32]:
-    """Inverse of the block-diagonal matrix over its non-zero 3x3 (and w) blocks."""
+    """Inverse of the block-diagonal matrix over its non-zero 3x3 (and w) blocks (a zero
+    block is a quantity computed outside the matrix)."""
     inv = np.zeros_like(m)
     for block in (
         slice(0, 3),
@@ -634,10 +647,8 @@ def _pointer_jumps(parents: NDArray[np.intp]) -> list[NDArray[np.intp]]:
     """Ancestor index arrays for pointer-jumping composition (-1 -> the identity row n)."""
     n = len(parents)
     anc = np.where(parents < 0, n, parents)
-    ext = np.append(anc, n)
     steps: list[NDArray[np.intp]] = []
     while np.any(anc < n):
         steps.append(anc.copy())
-        anc = ext[anc]
-        ext = np.append(anc, n)
+        anc = np.append(anc, n)[anc]
     return steps

@@ -175,3 +175,45 @@ def to_euler(q: FloatArray, order: str, degrees: bool = True) -> FloatArray:
     """Euler angles of unit quaternions (see the module's docstring for the convention)."""
     angles = matrix_to_euler(to_matrix(np.asarray(q, dtype=np.float64)), order)
     return np.degrees(angles) if degrees else angles
+
+
+_ENTRIES = ((0, 0), (0, 1), (0, 2), (1, 2), (2, 2), (1, 1), (2, 1))
+
+
+class EulerPlan:
+    """Euler angles of many quaternions in one order, precomputed: the seven matrix
+    entries the decomposition needs are one ``(7, 16) @ (16, n)`` product of ``q q``, the
+    axis permutation, angle signs, order and degrees one ``(3, 3)`` matrix.
+
+    :meth:`degrees` takes quaternions as rows, ``(4, n)`` (``w, x, y, z``), and returns
+    ``(3, n)``; same convention and gimbal-lock rule as :func:`matrix_to_euler`.
+    """
+
+    def __init__(self, order: str) -> None:
+        if not check_euler_order(order):
+            raise ValueError(
+                f"euler order {order!r}: one of {', '.join(EULER_ORDERS)} or lowercase"
+            )
+        self.order = order
+        extrinsic = order.islower()
+        axes_order = order.upper()[::-1] if extrinsic else order
+        idx = [_AXIS[c] for c in axes_order]
+        self._entries = np.stack([MATRIX[:, :, idx[a], idx[b]].reshape(16) for a, b in _ENTRIES])
+        sign = 1.0 if axes_order in ("XYZ", "YZX", "ZXY") else -1.0
+        out = np.eye(3)[::-1] if extrinsic else np.eye(3)
+        self._finish = np.ascontiguousarray(out * sign * (180.0 / np.pi))
+
+    def degrees(self, qt: FloatArray) -> FloatArray:
+        q = np.asarray(qt, dtype=np.float64)
+        qq = (q[:, None, :] * q[None, :, :]).reshape(16, -1)
+        p00, p01, p02, p12, p22, p11, p21 = self._entries @ qq
+        cb = np.hypot(p00, p01)
+        b = np.arctan2(p02, cb)
+        a = np.arctan2(-p12, p22)
+        c = np.arctan2(-p01, p00)
+        lock = cb < _LOCK
+        if lock.any():
+            a = np.where(lock, np.arctan2(p21, p11), a)
+            c = np.where(lock, 0.0, c)
+        out: FloatArray = self._finish @ np.stack([a, b, c])
+        return out
