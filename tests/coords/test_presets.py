@@ -21,7 +21,7 @@ GYRO = (1.0, 2.0, 3.0)  # rad/s
 # Worked out by hand. Position (x, y, z) = (north, east, down) = (1, 2, 3); the quaternion's
 # vector part and the gyro are axial (times det C: -1 in unity and unreal).
 EXPECTED = {
-    #          position            velocity            quaternion w x y z       world accel       world gyro
+    # preset: position, velocity, quaternion (w, x, y, z), world accel, world gyro
     "ned": ((1, 2, 3), (4, 5, 6), (0.5, 0.1, 0.7, 0.5), (0.1, 0.2, 0.3), (1, 2, 3)),
     "enu": ((2, 1, -3), (5, 4, -6), (0.5, 0.7, 0.1, -0.5), (0.2, 0.1, -0.3), (2, 1, -3)),
     "ros": ((1, -2, -3), (4, -5, -6), (0.5, 0.1, -0.7, -0.5), (0.1, -0.2, -0.3), (1, -2, -3)),
