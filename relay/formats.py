@@ -1,0 +1,213 @@
+"""A frame rendered for a variant: json, msgpack, binary, text (subscriber-api.md 2.2).
+
+``render(...)`` turns one ring entry's (converted) frame into a :class:`Payload` for one
+variant. The hub calls it once per entry and variant, never per subscriber.
+
+- ``json``: one object, keys in this order: ``type seq frame avatar name t dropped source``,
+  then the chosen per-bone fields (arrays of per-bone arrays, in the subscription's bone
+  order), ``euler`` when the contract asks, ``contact``. Encoded by orjson straight from
+  the float32 arrays (``OPT_SERIALIZE_NUMPY``).
+- ``msgpack``: the same map; per-bone floats and contacts as float32, ``t`` as float64
+  (float32 cannot hold a Unix time to the microsecond).
+- ``binary`` / ``text``: the Axis Neuron frame itself: the received bytes when the wire
+  form matches (byte-identical passthrough), re-encoded otherwise.
+
+``dropped`` differs per subscriber, and only for those that missed frames: a payload is
+kept as the bytes before and after the number, so ``with_dropped(n)`` is one
+concatenation and the common ``dropped=0`` bytes are shared.
+
+:class:`Framing` frames a payload for a transport (one WebSocket frame, or a TCP line),
+so one framed ``bytes`` object is written to every subscriber of the variant.
+"""
+
+from __future__ import annotations
+
+import importlib
+import struct
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import msgpack
+import numpy as np
+import orjson
+
+from relay.coords import Converted
+from relay.model import FIELDS, Frame
+from relay.protocol.binary import encode_frame
+from relay.subscription import Variant
+
+_OPT = orjson.OPT_SERIALIZE_NUMPY
+_single = msgpack.Packer(use_single_float=True, autoreset=True)
+_double = msgpack.Packer(use_single_float=False, autoreset=True)
+_DROPPED_JSON = b',"dropped":'
+_DROPPED_MSGPACK = _double.pack("dropped")
+
+
+@dataclass(frozen=True, slots=True)
+class Payload:
+    """A frame message for one variant; ``data`` is the one with ``dropped=0``."""
+
+    data: bytes
+    text: bool
+    """A WebSocket text message (json) rather than a binary one."""
+    prefix: bytes | None = None
+    suffix: bytes | None = None
+
+    def with_dropped(self, dropped: int) -> bytes:
+        """The message with another ``dropped`` value (binary/text carry none)."""
+        if dropped == 0 or self.prefix is None or self.suffix is None:
+            return self.data
+        if self.text:
+            return self.prefix + str(dropped).encode() + self.suffix
+        return self.prefix + _double.pack(dropped) + self.suffix
+
+
+def _columns(
+    data: np.ndarray, bones: tuple[int, ...] | None, fields: tuple[str, ...]
+) -> list[tuple[str, np.ndarray]]:
+    picked = data if bones is None else data[list(bones)]
+    return [
+        (name, np.ascontiguousarray(picked[:, FIELDS[name]])) for name in fields if name in FIELDS
+    ]
+
+
+def render(
+    variant: Variant,
+    *,
+    seq: int,
+    frame: Frame,
+    raw: bytes,
+    wire: str,
+    t: float,
+    state: str,
+    converted: Converted | None,
+) -> Payload:
+    """The frame message of ``variant`` for one entry (``converted``: the payload in the
+    variant's contract; unused by binary and text)."""
+    fmt, _contract, bones, fields = variant
+    if fmt == "binary":
+        return Payload(raw if wire == "binary" else encode_frame(frame), text=False)
+    if fmt == "text":
+        if wire == "text":
+            return Payload(raw, text=False)
+        # The codec's text encoder, imported on first use (only text subscribers of a
+        # binary source need it).
+        text_codec = importlib.import_module("relay.protocol.text")
+        return Payload(bytes(text_codec.encode_text(frame)), text=False)
+    if converted is None:
+        raise ValueError(f"format {fmt} needs the converted frame")
+    columns = _columns(converted.data, bones, fields)
+    euler = converted.euler
+    if euler is not None and bones is not None:
+        euler = euler[list(bones)]
+    contact = [float(c) for c in frame.contacts] if "contact" in fields else None
+    head = (
+        ("type", "frame"),
+        ("seq", seq),
+        ("frame", frame.frame_index),
+        ("avatar", frame.avatar),
+        ("name", frame.name),
+        ("t", t),
+    )
+    if fmt == "json":
+        start = orjson.dumps(dict(head))
+        tail: dict[str, object] = {"source": state}
+        for name, array in columns:
+            tail[name] = array
+        if euler is not None:
+            tail["euler"] = np.ascontiguousarray(euler, dtype=np.float32)
+        if contact is not None:
+            tail["contact"] = contact
+        end = orjson.dumps(tail, option=_OPT)
+        prefix = start[:-1] + _DROPPED_JSON
+        suffix = b"," + end[1:]
+        return Payload(prefix + b"0" + suffix, text=True, prefix=prefix, suffix=suffix)
+    if fmt == "msgpack":
+        parts = [_double.pack(key) + _double.pack(value) for key, value in head]
+        rest = [_double.pack("source") + _double.pack(state)]
+        for name, array in columns:
+            rest.append(_double.pack(name) + _single.pack(array.tolist()))
+        if euler is not None:
+            rest.append(_double.pack("euler") + _single.pack(euler.tolist()))
+        if contact is not None:
+            rest.append(_double.pack("contact") + _single.pack(contact))
+        header = _double.pack_map_header(len(parts) + 1 + len(rest))
+        prefix = header + b"".join(parts) + _DROPPED_MSGPACK
+        suffix = b"".join(rest)
+        return Payload(prefix + _double.pack(0) + suffix, text=False, prefix=prefix, suffix=suffix)
+    raise ValueError(f"unknown format {fmt!r}")
+
+
+def encode_message(message: Mapping[str, object], fmt: str) -> bytes:
+    """A control message (hello, status, pong, error) in ``fmt``: msgpack for msgpack
+    subscribers, JSON for everyone else."""
+    if fmt == "msgpack":
+        return _double.pack(dict(message))
+    return orjson.dumps(message, option=_OPT)
+
+
+_WS_SHORT = struct.Struct("!BB")
+_WS_MEDIUM = struct.Struct("!BBH")
+_WS_LONG = struct.Struct("!BBQ")
+
+
+def websocket_frame(payload: bytes, text: bool) -> bytes:
+    """One unmasked, unfragmented, uncompressed server-to-client WebSocket frame
+    (RFC 6455 section 5.2): FIN + opcode, the length, the payload."""
+    head1 = 0x81 if text else 0x82
+    n = len(payload)
+    if n < 126:
+        return _WS_SHORT.pack(head1, n) + payload
+    if n < 65536:
+        return _WS_MEDIUM.pack(head1, 126, n) + payload
+    return _WS_LONG.pack(head1, 127, n) + payload
+
+
+class Framing:
+    """How one transport frames payloads; ``key`` names it in the per-entry caches."""
+
+    key = "raw"
+
+    def frame(self, payload: bytes, text: bool, fmt: str) -> bytes:
+        """A frame message ready to write."""
+        return payload
+
+    def control(self, message: Mapping[str, object], fmt: str) -> bytes | None:
+        """A control message ready to write, or None where the format has no room."""
+        return None if fmt in ("binary", "text") else encode_message(message, fmt)
+
+
+class WebSocketFraming(Framing):
+    """One WebSocket message per frame; control messages as JSON text (msgpack binary
+    for msgpack subscribers)."""
+
+    key = "ws"
+
+    def frame(self, payload: bytes, text: bool, fmt: str) -> bytes:
+        return websocket_frame(payload, text)
+
+    def control(self, message: Mapping[str, object], fmt: str) -> bytes:
+        if fmt == "msgpack":
+            return websocket_frame(encode_message(message, fmt), text=False)
+        return websocket_frame(encode_message(message, "json"), text=True)
+
+
+class TcpFraming(Framing):
+    """json: one object per line; msgpack: consecutive objects; binary and text: Axis
+    Neuron frames back to back. Control messages only where the format has room."""
+
+    key = "tcp"
+
+    def frame(self, payload: bytes, text: bool, fmt: str) -> bytes:
+        return payload + b"\n" if fmt == "json" else payload
+
+    def control(self, message: Mapping[str, object], fmt: str) -> bytes | None:
+        if fmt == "json":
+            return encode_message(message, fmt) + b"\n"
+        if fmt == "msgpack":
+            return encode_message(message, fmt)
+        return None
+
+
+WEBSOCKET = WebSocketFraming()
+TCP = TcpFraming()

@@ -1,0 +1,915 @@
+"""Fan-out: the source's sink, the subscribers, their variants, policies and drops.
+
+Synchronous and without asyncio (architecture.md principle 3): the source calls
+:meth:`Hub.publish` for every frame and the frame is written to every subscriber's
+transport before ``publish`` returns. Nothing here waits.
+
+The live path, per frame (performance.md, "Consequences for the design"):
+
+1. Append the frame to the :class:`~relay.ring.Ring` (per-avatar ``seq``).
+2. For each *gate* (an avatar filter and a rate), decide once whether the frame passes:
+   decimation keeps the first frame of each cell of a fixed grid over the source frame
+   index (``floor(index / step)``), so subscribers at the same rate get the same frames.
+   A gate keeps a running count of the frames it passed; ``dropped`` is always a
+   difference of these counts, so it is honest whatever the reason (slowness, ring
+   overrun) and never counts the subscriber's own rate.
+3. For each *group* (variant x transport framing x gate) whose gate passed: convert once
+   per contract, render once per variant, frame once per transport (all cached in the
+   ring entry), then the inner loop: ``if can_write(): write(data)`` over a plain list of
+   the group's subscribers that are up to date. The same ``bytes`` object goes to every
+   one of them.
+4. A subscriber whose transport is over its bound misses the frame. It leaves the
+   up-to-date list: a ``latest`` one is retried on the next frame with ``dropped`` spliced
+   into the payload (cached per value, so ``dropped=0`` stays shared); a ``sequential``
+   one gets a cursor into the ring and is caught up from there by its publisher's task
+   (:meth:`Hub.catch_up`), counting what the ring overwrote before it got there.
+5. One warning when a subscriber starts falling behind, one line when it recovers, and
+   :meth:`Hub.check_stalls` closes one that could not be written for ``stall_after``
+   seconds (WebSocket close 1013, TCP abort).
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import math
+import secrets
+from collections import Counter, deque
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+from relay import __version__, formats
+from relay.coords import Contract, Converted, Converter, Export, describe
+from relay.model import Frame
+from relay.ring import Entry, Ring, matches_avatar
+from relay.skeleton import Skeleton, SkeletonVariant, get_skeleton
+from relay.sources.base import SourceState, Wire
+from relay.subscription import Subscription, Variant, parse_subscription
+
+logger = logging.getLogger(__name__)
+
+LATENCY_BUCKETS = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 1.0)
+"""Upper bounds (seconds) of the publish-to-write latency histogram."""
+CLOSE_TOO_SLOW = 1013
+"""WebSocket close code for a subscriber closed by the stall watchdog ("try again later")."""
+CLOSE_GOING_AWAY = 1001
+
+
+class SubscriberSink(Protocol):
+    """What a publisher hands the hub for one subscriber.
+
+    ``write`` is only called right after ``can_write()`` returned True for frames, and at
+    any time for small control messages (it must then drop the bytes silently if the
+    connection is gone). Optional attributes: ``framing`` (a :class:`formats.Framing`,
+    default: raw payloads), ``peer`` (a string for /api/status), and
+    ``request_catch_up()`` (called when a sequential subscriber fell behind: the
+    publisher then calls :meth:`Hub.catch_up` whenever the transport drains; without it
+    the hub catches up on the next frames itself).
+    """
+
+    def write(self, data: bytes) -> None: ...
+
+    def can_write(self) -> bool: ...
+
+    def close(self, code: int, reason: str) -> None: ...
+
+
+CLEAN, DIRTY, BEHIND, CLOSED = "live", "skipping", "catching-up", "closed"
+
+
+@dataclass(eq=False)
+class Subscriber:
+    """One subscriber: the handle :meth:`Hub.subscribe` returns."""
+
+    id: int
+    subscription: Subscription
+    sink: SubscriberSink
+    group: _Group
+    since: float
+    peer: str
+    write: Callable[[bytes], None] = field(repr=False)
+    can_write: Callable[[], bool] = field(repr=False)
+    catch_up_hook: Callable[[], None] | None = field(repr=False, default=None)
+    state: str = CLEAN
+    last_cum: int | None = None
+    """The gate count of the last frame delivered (None: not known yet)."""
+    cursor: int = 0
+    """Sequential catching up: the next ring position to consider."""
+    blocked_since: float | None = None
+    last_t: float = 0.0
+    sent_extra: int = 0
+    bytes_extra: int = 0
+    base_frames: int = 0
+    base_bytes: int = 0
+    dropped: int = 0
+    episodes: int = 0
+
+    @property
+    def sent(self) -> int:
+        if self.state == CLEAN:
+            return self.sent_extra + self.group.frames - self.base_frames
+        return self.sent_extra
+
+    @property
+    def bytes_sent(self) -> int:
+        if self.state == CLEAN:
+            return self.bytes_extra + self.group.bytes - self.base_bytes
+        return self.bytes_extra
+
+
+_serials = itertools.count(1)
+
+
+class _Gate:
+    """An avatar filter and a rate: decides once per frame whether it passes."""
+
+    def __init__(self, avatar: int | str | None, rate: float | None) -> None:
+        self.avatar = avatar
+        self.rate = rate
+        self.cum = 0
+        self.users = 0
+        self._step: dict[int, tuple[float, float]] = {}
+        """avatar -> (index rate the step was computed from, step)."""
+        self._cell: dict[int, int] = {}
+        self.serial = next(_serials)
+
+    def decide(self, frame: Frame, grid: int, index_rate: float | None) -> bool:
+        if not matches_avatar(frame, self.avatar):
+            return False
+        rate = self.rate
+        if rate is None or not index_rate:
+            return True
+        avatar = frame.avatar
+        basis, step = self._step.get(avatar, (0.0, 1.0))
+        if not basis or abs(index_rate - basis) > 0.05 * basis:
+            # Hysteresis: the grid only moves when the source's rate really changes.
+            step = index_rate / rate
+            self._step[avatar] = (index_rate, step)
+        if step <= 1.0:
+            return True
+        cell = math.floor(grid / step + 1e-9)
+        if self._cell.get(avatar) == cell:
+            return False
+        self._cell[avatar] = cell
+        return True
+
+
+class _Group:
+    """Subscribers that receive the same bytes: one variant, one framing, one gate."""
+
+    def __init__(
+        self, key: object, variant: Variant, vid: int, framing: formats.Framing, gate: _Gate
+    ) -> None:
+        self.key = key
+        self.variant = variant
+        self.vid = vid
+        self.fmt = variant[0]
+        self.framing = framing
+        self.gate = gate
+        self.clean: list[Subscriber] = []
+        self.dirty: list[Subscriber] = []
+        self.behind: list[Subscriber] = []
+        self.frames = 0
+        self.bytes = 0
+        self.last_len = 0
+
+    def __len__(self) -> int:
+        return len(self.clean) + len(self.dirty) + len(self.behind)
+
+
+class _RateMeter:
+    """Frame rate and frame-index rate of one avatar, from the last arrivals."""
+
+    def __init__(self) -> None:
+        self.points: deque[tuple[float, int]] = deque(maxlen=64)
+        self.uses_index = False
+
+    def add(self, t: float, frame_index: int, seq: int) -> int:
+        if frame_index:
+            self.uses_index = True
+        grid = frame_index if self.uses_index else seq
+        if self.points and grid < self.points[-1][1]:
+            self.points.clear()  # the source restarted its count
+        self.points.append((t, grid))
+        return grid
+
+    def rates(self) -> tuple[float | None, float | None]:
+        pts = self.points
+        if len(pts) < 3:
+            return None, None
+        dt = pts[-1][0] - pts[0][0]
+        if dt <= 0:
+            return None, None
+        return (len(pts) - 1) / dt, (pts[-1][1] - pts[0][1]) / dt
+
+
+class Hub:
+    """The IngestSink of the source and the fan-out to every subscriber."""
+
+    def __init__(
+        self,
+        ring: Ring | None = None,
+        *,
+        source_kind: str = "none",
+        export: Export | None = None,
+        skeleton: SkeletonVariant = "axis-neuron",
+        stale_after: float | None = None,
+        stall_after: float = 2.0,
+        clock: Callable[[], float] | None = None,
+        session: str | None = None,
+        cache_frames: int = 32,
+    ) -> None:
+        """``stale_after``: seconds without frames before the source is ``stale``
+        (None: 0.5 s or 6 frame intervals, whichever is longer). ``stall_after``: seconds
+        a subscriber may stay unwritable before it is closed. ``clock``: the time source
+        (Unix seconds) for latency and the watchdog; without one the hub uses arrival
+        times. ``cache_frames``: how many of the newest entries keep their rendered bytes.
+        """
+        self.ring = ring if ring is not None else Ring()
+        self.source_kind = source_kind
+        self.source: Any = None
+        self.export = export or Export()
+        self.skeleton_variant: SkeletonVariant = skeleton
+        self.stale_after = stale_after
+        self.stall_after = stall_after
+        self._clock = clock
+        self.session = session or secrets.token_hex(8)
+        self.cache_frames = cache_frames
+        self.state = SourceState.RECONNECTING
+        self.state_detail = "waiting for the first frame"
+        self.n_bones = 59
+        self._gates: dict[tuple[object, float | None], _Gate] = {}
+        self._groups: dict[object, _Group] = {}
+        self._group_list: list[_Group] = []
+        self._variant_ids: dict[Variant, int] = {}
+        self._contract_ids: dict[Contract, int] = {}
+        self._converters: dict[tuple[int, int], Converter] = {}
+        self._subscribers: dict[int, Subscriber] = {}
+        self._next_id = 1
+        self._meters: dict[int, _RateMeter] = {}
+        self._listeners: list[Callable[[Entry], None]] = []
+        self._marks: dict[int, tuple[int, dict[int, int]]] = {}
+        """ring slot -> (position, gate serial -> gate count if passed, else -1)."""
+        self.last_arrival: float | None = None
+        self.frames_in = 0
+        self.bytes_in = 0
+        self.discarded_bytes: Counter[str] = Counter()
+        self.discarded_runs: Counter[str] = Counter()
+        self.state_changes = 0
+        self.encodes: Counter[str] = Counter()
+        """Payload renderings by format (one per entry and variant)."""
+        self.conversions = 0
+        self.frames_sent = 0
+        self.frames_dropped = 0
+        self.stalled_closed = 0
+        self.encode_errors = 0
+        self.latency_counts = [0] * (len(LATENCY_BUCKETS) + 1)
+        self.latency_sum = 0.0
+
+    # -- configuration -------------------------------------------------------------------
+
+    def attach_source(self, source: Any) -> None:
+        """Take the kind, export and skeleton of the source that feeds this hub."""
+        self.source = source
+        self.source_kind = str(getattr(source, "kind", "source"))
+        self.export = getattr(source, "export", None) or self.export
+        self.skeleton_variant = getattr(source, "skeleton", self.skeleton_variant)
+
+    @property
+    def skeleton(self) -> Skeleton:
+        return get_skeleton(
+            self.skeleton_variant, self.n_bones if self.n_bones in (21, 59) else 59
+        )
+
+    def parse(self, options: str | Mapping[str, object], transport: str = "ws") -> Subscription:
+        """``parse_subscription`` against this hub's skeleton, export and ring."""
+        return parse_subscription(
+            options,
+            transport=transport,
+            skeleton=self.skeleton,
+            export=self.export,
+            max_preroll=self.ring.max_frames,
+        )
+
+    def add_ingest_listener(self, fn: Callable[[Entry], None]) -> None:
+        """Call ``fn(entry)`` for every new ring entry (after the subscribers got it)."""
+        self._listeners.append(fn)
+
+    def remove_ingest_listener(self, fn: Callable[[Entry], None]) -> None:
+        if fn in self._listeners:
+            self._listeners.remove(fn)
+
+    def _now(self) -> float:
+        if self._clock is not None:
+            return self._clock()
+        return self.last_arrival or 0.0
+
+    # -- the IngestSink --------------------------------------------------------------------
+
+    def publish(
+        self, frame: Frame, raw: bytes, t: float, wire: Wire, seq: int | None = None
+    ) -> None:
+        """A frame from the source: ring, gates, groups, writes. Never waits."""
+        if self.state is not SourceState.LIVE:
+            self._set_state(SourceState.LIVE, "frames flowing", t)
+        self.last_arrival = t
+        self.frames_in += 1
+        self.bytes_in += len(raw)
+        self.n_bones = frame.n_bones
+        entry = self.ring.append(frame, raw, wire, t, state=SourceState.LIVE, seq=seq)
+        old = self.ring.get(entry.position - self.cache_frames)
+        if old is not None:
+            old.cache.clear()  # memory: only the newest entries keep rendered bytes
+        meter = self._meters.get(frame.avatar)
+        if meter is None:
+            meter = self._meters[frame.avatar] = _RateMeter()
+        grid = meter.add(t, frame.frame_index, entry.seq)
+        index_rate = meter.rates()[1]
+        marks: dict[int, int] = {}
+        passed: set[_Gate] = set()
+        for gate in self._gates.values():
+            if gate.decide(frame, grid, index_rate):
+                gate.cum += 1
+                marks[gate.serial] = gate.cum
+                passed.add(gate)
+            else:
+                marks[gate.serial] = -1
+        self._marks[entry.position % self.ring.max_frames] = (entry.position, marks)
+        for group in self._group_list:
+            if group.gate in passed:
+                self._deliver(group, entry)
+        for fn in self._listeners:
+            try:
+                fn(entry)
+            except Exception:
+                logger.exception("ingest listener %r failed", fn)
+
+    def set_source_state(self, state: SourceState, detail: str = "") -> None:
+        """The source lost its input, is reconnecting, or ended (LIVE comes with frames)."""
+        if state is not self.state or detail != self.state_detail:
+            self._set_state(state, detail, self._now())
+
+    def bytes_discarded(self, count: int, reason: str) -> None:
+        self.discarded_bytes[reason] += count
+        self.discarded_runs[reason] += 1
+
+    def check_stale(self, now: float) -> bool:
+        """Turn the state ``stale`` when frames stopped; True when it changed."""
+        if self.state is not SourceState.LIVE or self.last_arrival is None:
+            return False
+        if now - self.last_arrival > self.stale_bound():
+            self._set_state(
+                SourceState.STALE, "no frames for %.2f s" % (now - self.last_arrival), now
+            )
+            return True
+        return False
+
+    def stale_bound(self) -> float:
+        if self.stale_after is not None:
+            return self.stale_after
+        rate = self.rate_hz()
+        return max(0.5, 6.0 / rate) if rate else 0.5
+
+    def tick(self, now: float) -> None:
+        """The periodic checks: staleness and the stall watchdog."""
+        self.check_stale(now)
+        self.check_stalls(now)
+
+    # -- state -----------------------------------------------------------------------------
+
+    def _set_state(self, state: SourceState, detail: str, now: float) -> None:
+        previous = self.state
+        self.state = state
+        self.state_detail = detail
+        self.state_changes += 1
+        if state is SourceState.LIVE or previous is SourceState.LIVE:
+            log = logger.warning if state is not SourceState.LIVE else logger.info
+            log("source %s: %s (%s)", self.source_kind, state.value, detail)
+        message = {
+            "type": "status",
+            "source": state.value,
+            "detail": detail,
+            "t": now,
+            "rate_hz": self.rate_hz(),
+        }
+        cache: dict[tuple[str, str], bytes | None] = {}
+        for rec in list(self._subscribers.values()):
+            group = rec.group
+            key = (group.framing.key, group.fmt)
+            if key not in cache:
+                cache[key] = group.framing.control(message, group.fmt)
+            data = cache[key]
+            if data is not None:
+                try:
+                    rec.write(data)
+                except Exception:
+                    logger.debug("status write to subscriber %d failed", rec.id, exc_info=True)
+
+    def rate_hz(self) -> float | None:
+        """The frame rate per avatar measured from arrivals (the fastest avatar)."""
+        best: float | None = None
+        for meter in self._meters.values():
+            rate = meter.rates()[0]
+            if rate is not None and (best is None or rate > best):
+                best = rate
+        return best
+
+    # -- subscribers -----------------------------------------------------------------------
+
+    def hello(self, sub: Subscription) -> dict[str, object]:
+        """The first message of every stream (subscriber-api.md section 2.1)."""
+        subscription: dict[str, object] = {"format": sub.format}
+        subscription.update(describe(sub.contract))
+        own = sub.describe()
+        del own["format"]
+        if own["bones"] is None:
+            own["bones"] = list(self.skeleton.bones)
+        own["rate"] = sub.rate if sub.rate is not None else self.rate_hz()
+        subscription.update(own)
+        return {
+            "type": "hello",
+            "relay": __version__,
+            "session": self.session,
+            "subscription": subscription,
+            "skeleton": self.skeleton.describe(),
+            "source": {
+                "kind": self.source_kind,
+                "state": self.state.value,
+                "rate_hz": self.rate_hz(),
+            },
+        }
+
+    def subscribe(self, sub: Subscription, sink: SubscriberSink) -> Subscriber:
+        """Add a subscriber: its preroll is written now, then every live frame."""
+        framing: formats.Framing = getattr(sink, "framing", None) or formats.Framing()
+        gate_key = (sub.avatar, sub.rate)
+        gate = self._gates.get(gate_key)
+        if gate is None:
+            gate = self._gates[gate_key] = _Gate(sub.avatar, sub.rate)
+        variant = sub.variant
+        vid = self._variant_ids.setdefault(variant, len(self._variant_ids) + 1)
+        self._contract_ids.setdefault(sub.contract, len(self._contract_ids) + 1)
+        key = (vid, framing.key, gate_key)
+        group = self._groups.get(key)
+        if group is None:
+            group = self._groups[key] = _Group(key, variant, vid, framing, gate)
+            self._group_list.append(group)
+            gate.users += 1
+        rec = Subscriber(
+            id=self._next_id,
+            subscription=sub,
+            sink=sink,
+            group=group,
+            since=self._now(),
+            peer=str(getattr(sink, "peer", "")),
+            write=sink.write,
+            can_write=sink.can_write,
+            catch_up_hook=getattr(sink, "request_catch_up", None),
+        )
+        self._next_id += 1
+        self._subscribers[rec.id] = rec
+        logger.info("subscriber %d joined (%s) %s", rec.id, framing.key, _options_text(sub))
+        if sub.preroll:
+            entries = self.ring.recent(sub.preroll, sub.avatar)
+            if entries:
+                rec.state = BEHIND
+                rec.cursor = entries[0].position
+                group.behind.append(rec)
+                self.catch_up(rec, limit=sub.preroll + self.ring.max_frames)
+                if rec.state == BEHIND and sub.policy == "latest":
+                    # latest never works through a backlog: skip to the live frames.
+                    group.behind.remove(rec)
+                    self._join(rec, DIRTY)
+                elif rec.state == BEHIND:
+                    self._request_catch_up(rec)
+                return rec
+        self._join(rec, CLEAN)
+        rec.last_cum = gate.cum
+        return rec
+
+    def unsubscribe(self, handle: Subscriber) -> None:
+        """Remove a subscriber (idempotent)."""
+        if self._subscribers.pop(handle.id, None) is None:
+            return
+        group = handle.group
+        self._leave(handle)
+        handle.state = CLOSED
+        if not len(group):
+            del self._groups[group.key]
+            self._group_list.remove(group)
+            gate = group.gate
+            gate.users -= 1
+            if gate.users <= 0:
+                self._gates.pop((gate.avatar, gate.rate), None)
+        logger.info(
+            "subscriber %d left: %d frames sent, %d dropped",
+            handle.id,
+            handle.sent,
+            handle.dropped,
+        )
+
+    def close_all(self, code: int = CLOSE_GOING_AWAY, reason: str = "relay shutting down") -> None:
+        """Close every subscriber (shutdown) and forget them."""
+        for rec in list(self._subscribers.values()):
+            try:
+                rec.sink.close(code, reason)
+            finally:
+                self.unsubscribe(rec)
+
+    def subscribers(self) -> list[Subscriber]:
+        return list(self._subscribers.values())
+
+    # -- group membership ------------------------------------------------------------------
+
+    def _join(self, rec: Subscriber, state: str) -> None:
+        group = rec.group
+        rec.state = state
+        if state == CLEAN:
+            rec.base_frames = group.frames
+            rec.base_bytes = group.bytes
+            group.clean.append(rec)
+        elif state == DIRTY:
+            group.dirty.append(rec)
+        else:
+            group.behind.append(rec)
+
+    def _leave(self, rec: Subscriber) -> None:
+        group = rec.group
+        if rec.state == CLEAN:
+            rec.sent_extra = rec.sent
+            rec.bytes_extra = rec.bytes_sent
+            if rec in group.clean:
+                group.clean.remove(rec)
+        elif rec.state == DIRTY:
+            if rec in group.dirty:
+                group.dirty.remove(rec)
+        elif rec.state == BEHIND and rec in group.behind:
+            group.behind.remove(rec)
+
+    def _request_catch_up(self, rec: Subscriber) -> None:
+        if rec.catch_up_hook is not None:
+            try:
+                rec.catch_up_hook()
+            except Exception:
+                logger.exception("subscriber %d: catch-up request failed", rec.id)
+
+    def _fell_behind(self, rec: Subscriber, entry: Entry, now: float) -> None:
+        """``rec`` (up to date so far) could not take ``entry``."""
+        group = rec.group
+        # It had every frame this group passed before this one.
+        rec.sent_extra += group.frames - 1 - rec.base_frames
+        rec.bytes_extra += group.bytes - group.last_len - rec.base_bytes
+        rec.last_cum = group.gate.cum - 1
+        rec.last_t = entry.t
+        rec.blocked_since = now
+        rec.episodes += 1
+        logger.warning(
+            "subscriber %d (%s) is falling behind: its transport is over its bound",
+            rec.id,
+            rec.peer or group.framing.key,
+        )
+        if rec.subscription.policy == "sequential":
+            rec.cursor = entry.position
+            self._join(rec, BEHIND)
+            self._request_catch_up(rec)
+        else:
+            self._join(rec, DIRTY)
+
+    def _report_dropped(self, rec: Subscriber, dropped: int) -> None:
+        rec.dropped += dropped
+        self.frames_dropped += dropped
+
+    def pending_dropped(self, rec: Subscriber) -> int:
+        """Frames a skipping subscriber missed and has not been told about yet."""
+        if rec.state == DIRTY and rec.last_cum is not None:
+            return max(0, rec.group.gate.cum - rec.last_cum)
+        return 0
+
+    # -- rendering (cached per entry) ------------------------------------------------------
+
+    def _converted(self, entry: Entry, contract: Contract) -> Converted:
+        cid = self._contract_ids.setdefault(contract, len(self._contract_ids) + 1)
+        key = ("c", cid)
+        conv = entry.cache.get(key)
+        if conv is None:
+            n = entry.frame.n_bones
+            converter = self._converters.get((cid, n))
+            if converter is None:
+                skeleton = get_skeleton(self.skeleton_variant, n if n in (21, 59) else 59)
+                converter = Converter(contract, self.export, skeleton)
+                self._converters[(cid, n)] = converter
+            conv = converter.convert(entry.frame.data)
+            self.conversions += 0 if converter.is_identity else 1
+            entry.cache[key] = conv
+        assert isinstance(conv, Converted)
+        return conv
+
+    def _payload(self, entry: Entry, group: _Group, state: str) -> formats.Payload:
+        key = ("p", group.vid, state)
+        payload = entry.cache.get(key)
+        if payload is None:
+            variant = group.variant
+            fmt = variant[0]
+            converted = self._converted(entry, variant[1]) if fmt in ("json", "msgpack") else None
+            payload = formats.render(
+                variant,
+                seq=entry.seq,
+                frame=entry.frame,
+                raw=entry.raw,
+                wire=entry.wire,
+                t=entry.t,
+                state=state,
+                converted=converted,
+            )
+            self.encodes[fmt] += 1
+            entry.cache[key] = payload
+        assert isinstance(payload, formats.Payload)
+        return payload
+
+    def _framed(self, entry: Entry, group: _Group, state: str, dropped: int = 0) -> bytes:
+        if dropped:
+            payload = self._payload(entry, group, state)
+            return group.framing.frame(payload.with_dropped(dropped), payload.text, group.fmt)
+        key = ("f", group.vid, group.framing.key, state)
+        data = entry.cache.get(key)
+        if data is None:
+            payload = self._payload(entry, group, state)
+            data = entry.cache[key] = group.framing.frame(payload.data, payload.text, group.fmt)
+        assert isinstance(data, bytes)
+        return data
+
+    # -- the live path ---------------------------------------------------------------------
+
+    def _deliver(self, group: _Group, entry: Entry) -> None:
+        try:
+            data = self._framed(entry, group, "live")
+        except Exception:
+            self.encode_errors += 1
+            logger.exception("rendering %s for subscribers failed", group.fmt)
+            return
+        n = len(data)
+        group.frames += 1
+        group.bytes += n
+        group.last_len = n
+        clean = group.clean
+        missed: list[Subscriber] = []
+        broken: list[Subscriber] = []
+        # The inner loop: one prebuilt bytes object, a plain list, two calls each.
+        for rec in clean:
+            try:
+                if rec.can_write():
+                    rec.write(data)
+                else:
+                    missed.append(rec)
+            except Exception:
+                broken.append(rec)
+        sent = len(clean) - len(missed) - len(broken)
+        now = self._now()
+        if group.dirty:
+            sent += self._deliver_dirty(group, entry, now)
+        for rec in missed:
+            clean.remove(rec)
+            self._fell_behind(rec, entry, now)
+        for rec in broken:
+            self._broken(rec)
+        self.frames_sent += sent
+        if self._clock is not None:
+            self._observe(now - entry.t)
+        if group.behind:
+            for rec in list(group.behind):
+                if rec.catch_up_hook is None:
+                    self.catch_up(rec)
+
+    def _deliver_dirty(self, group: _Group, entry: Entry, now: float) -> int:
+        """Skipping subscribers: the frame with their ``dropped`` if they can take it."""
+        cum = group.gate.cum
+        by_dropped: dict[int, bytes] = {}
+        sent = 0
+        for rec in list(group.dirty):
+            try:
+                if not rec.can_write():
+                    continue
+            except Exception:
+                self._broken(rec)
+                continue
+            last = rec.last_cum
+            dropped = max(0, cum - last - 1) if last is not None else 0
+            data = by_dropped.get(dropped)
+            if data is None:
+                data = by_dropped[dropped] = self._framed(entry, group, "live", dropped)
+            try:
+                rec.write(data)
+            except Exception:
+                self._broken(rec)
+                continue
+            sent += 1
+            rec.sent_extra += 1
+            rec.bytes_extra += len(data)
+            rec.last_cum = cum
+            rec.last_t = entry.t
+            self._report_dropped(rec, dropped)
+            group.dirty.remove(rec)
+            logger.info("subscriber %d recovered after missing %d frames", rec.id, dropped)
+            rec.blocked_since = None
+            self._join(rec, CLEAN)
+        return sent
+
+    def _broken(self, rec: Subscriber) -> None:
+        logger.warning("subscriber %d: write failed; closing it", rec.id, exc_info=True)
+        try:
+            rec.sink.close(1011, "write failed")
+        finally:
+            self.unsubscribe(rec)
+
+    def _observe(self, latency: float) -> None:
+        self.latency_sum += latency
+        for i, bound in enumerate(LATENCY_BUCKETS):
+            if latency <= bound:
+                self.latency_counts[i] += 1
+                return
+        self.latency_counts[-1] += 1
+
+    # -- catching up from the ring ---------------------------------------------------------
+
+    def catch_up(self, handle: Subscriber, limit: int = 256) -> bool:
+        """Write a behind subscriber's backlog from the ring while its transport takes it,
+        at most ``limit`` frames; True once it is back on the live path (or gone)."""
+        rec = handle
+        if rec.state != BEHIND:
+            return True
+        group = rec.group
+        gate = group.gate
+        ring = self.ring
+        state_now = self.state.value
+        written = 0
+        while True:
+            # What the ring overwrote is counted by the gate counts below.
+            rec.cursor = max(rec.cursor, ring.first_position)
+            if rec.cursor >= ring.next_position:
+                group.behind.remove(rec)
+                if rec.last_cum is not None and rec.last_cum < gate.cum:
+                    self._join(rec, DIRTY)  # the next frame reports what was lost
+                else:
+                    rec.blocked_since = None
+                    if rec.episodes:
+                        logger.info("subscriber %d caught up", rec.id)
+                    self._join(rec, CLEAN)
+                    rec.last_cum = gate.cum
+                return True
+            if written >= limit:
+                return False
+            entry = ring.get(rec.cursor)
+            if entry is None:  # pragma: no cover - positions in range are held
+                rec.cursor += 1
+                continue
+            cum = self._mark(entry, gate)
+            if cum == -1 or (
+                cum is None
+                and not (rec.last_cum is None and matches_avatar(entry.frame, gate.avatar))
+            ):
+                # Not for this gate; or older than the gate and not a preroll frame.
+                rec.cursor += 1
+                continue
+            try:
+                writable = rec.can_write()
+            except Exception:
+                self._broken(rec)
+                return True
+            if not writable:
+                if rec.blocked_since is None:
+                    rec.blocked_since = self._now()
+                return False
+            last = rec.last_cum
+            dropped = max(0, cum - last - 1) if (cum is not None and last is not None) else 0
+            state = state_now if state_now != "live" else entry.state.value
+            data = self._framed(entry, group, state, dropped)
+            rec.write(data)
+            written += 1
+            rec.sent_extra += 1
+            rec.bytes_extra += len(data)
+            self._report_dropped(rec, dropped)
+            self.frames_sent += 1
+            rec.last_t = entry.t
+            rec.blocked_since = None
+            if cum is not None:
+                rec.last_cum = cum
+            rec.cursor += 1
+
+    def _mark(self, entry: Entry, gate: _Gate) -> int | None:
+        """The gate count of ``entry`` if the gate passed it, -1 if it did not, None if
+        the gate did not exist yet."""
+        held = self._marks.get(entry.position % self.ring.max_frames)
+        if held is None or held[0] != entry.position:
+            return None
+        return held[1].get(gate.serial)
+
+    # -- watchdog and statistics -----------------------------------------------------------
+
+    def check_stalls(self, now: float) -> list[Subscriber]:
+        """Close subscribers that could not be written for longer than ``stall_after``."""
+        closed: list[Subscriber] = []
+        for rec in list(self._subscribers.values()):
+            since = rec.blocked_since
+            if since is not None and rec.state != CLEAN and now - since > self.stall_after:
+                logger.warning(
+                    "subscriber %d (%s) stalled for %.1f s: closing it",
+                    rec.id,
+                    rec.peer or rec.group.framing.key,
+                    now - since,
+                )
+                self.stalled_closed += 1
+                try:
+                    rec.sink.close(CLOSE_TOO_SLOW, "subscriber too slow")
+                finally:
+                    self.unsubscribe(rec)
+                closed.append(rec)
+        return closed
+
+    def subscriber_statistics(self, rec: Subscriber) -> dict[str, object]:
+        newest = self.ring.latest()
+        gate = rec.group.gate
+        if rec.state == CLEAN:
+            lag_frames = 0
+            lag_s = 0.0
+        elif rec.state == BEHIND:
+            lag_frames = max(0, self.ring.next_position - rec.cursor)
+            lag_s = max(0.0, newest.t - rec.last_t) if newest and rec.last_t else 0.0
+        else:
+            lag_frames = max(0, gate.cum - (rec.last_cum or 0))
+            lag_s = max(0.0, newest.t - rec.last_t) if newest and rec.last_t else 0.0
+        sub = rec.subscription
+        return {
+            "id": rec.id,
+            "peer": rec.peer,
+            "transport": rec.group.framing.key,
+            "format": sub.format,
+            "coords": sub.contract.coords,
+            "policy": sub.policy,
+            "options": dict(sub.options),
+            "state": rec.state,
+            "sent": rec.sent,
+            "dropped": rec.dropped,
+            "bytes": rec.bytes_sent,
+            "lag_frames": lag_frames,
+            "lag_s": lag_s,
+            "since": rec.since,
+            "episodes": rec.episodes,
+        }
+
+    def statistics(self) -> dict[str, object]:
+        """A snapshot for /api/status and /metrics."""
+        now = self._now()
+        source: dict[str, object] = {}
+        if self.source is not None:
+            try:
+                source.update(self.source.statistics())
+            except Exception:
+                logger.debug("source statistics failed", exc_info=True)
+        source.update(
+            {
+                "kind": self.source_kind,
+                "state": self.state.value,
+                "detail": self.state_detail,
+                "rate_hz": self.rate_hz(),
+                "last_frame_age_s": (now - self.last_arrival) if self.last_arrival else None,
+                "frames_in": self.frames_in,
+                "bytes_in": self.bytes_in,
+                "discarded_bytes": dict(self.discarded_bytes),
+                "discarded_runs": dict(self.discarded_runs),
+                "state_changes": self.state_changes,
+            }
+        )
+        source.setdefault("reconnects", 0)
+        subs = [self.subscriber_statistics(rec) for rec in self._subscribers.values()]
+        by_format: Counter[str] = Counter()
+        by_contract: Counter[str] = Counter()
+        for rec in self._subscribers.values():
+            by_format[rec.subscription.format] += 1
+            by_contract[rec.subscription.contract.coords] += 1
+        return {
+            "relay": __version__,
+            "session": self.session,
+            "source": source,
+            "ring": self.ring.statistics(),
+            "subscribers": subs,
+            "subscribers_by_format": dict(by_format),
+            "subscribers_by_contract": dict(by_contract),
+            "variants": len({g.vid for g in self._group_list}),
+            "groups": len(self._group_list),
+            "frames_sent": self.frames_sent,
+            "frames_dropped": self.frames_dropped,
+            "stalled_closed": self.stalled_closed,
+            "encodes": dict(self.encodes),
+            "encode_errors": self.encode_errors,
+            "conversions": self.conversions,
+            "latency": {
+                "buckets": list(LATENCY_BUCKETS),
+                "counts": list(self.latency_counts),
+                "sum": self.latency_sum,
+            },
+        }
+
+
+def _options_text(sub: Subscription) -> str:
+    return "&".join(f"{k}={v}" for k, v in sub.options) or "(defaults)"

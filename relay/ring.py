@@ -1,0 +1,151 @@
+"""The ring of recent frames (architecture.md, "Fan-out").
+
+Bounded by a number of frames and, optionally, by an age in seconds (measured between
+the newest and the oldest entry's arrival times, so the ring never reads a clock). Each
+entry has a ring *position* (one counter for the whole ring, so a subscriber's cursor is
+one integer) and a *seq* per avatar (subscriber-api.md 2.2: gap-free at the source; a
+relaying source may give its own). Every entry carries a small cache: the frame
+converted per contract, the payload per variant, the framed bytes per transport; it
+dies with the entry, so memory stays bounded by the ring.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+from relay.model import Frame
+from relay.sources.base import SourceState, Wire
+
+
+@dataclass(slots=True, eq=False)
+class Entry:
+    """One received frame as the hub keeps it."""
+
+    position: int
+    seq: int
+    frame: Frame
+    raw: bytes
+    wire: Wire
+    t: float
+    """Arrival time (Unix seconds), stamped by the source."""
+    state: SourceState
+    """The source's state when the frame arrived."""
+    cache: dict[object, object] = field(default_factory=dict)
+
+
+class Ring:
+    """A bounded sequence of entries addressed by position."""
+
+    def __init__(self, max_frames: int = 1024, max_seconds: float | None = None) -> None:
+        if max_frames < 1:
+            raise ValueError("max_frames must be at least 1")
+        if max_seconds is not None and max_seconds <= 0:
+            raise ValueError("max_seconds must be above 0")
+        self.max_frames = max_frames
+        self.max_seconds = max_seconds
+        self._slots: list[Entry | None] = [None] * max_frames
+        self._first = 0
+        """Position of the oldest entry held."""
+        self._next = 0
+        """Position the next entry gets."""
+        self._next_seq: dict[int, int] = {}
+        self.overwritten = 0
+        """Entries pushed out (by size or age) since the start."""
+
+    def append(
+        self,
+        frame: Frame,
+        raw: bytes,
+        wire: Wire,
+        t: float,
+        *,
+        state: SourceState = SourceState.LIVE,
+        seq: int | None = None,
+    ) -> Entry:
+        """Add a frame; its seq is the avatar's next one unless ``seq`` is given."""
+        avatar = frame.avatar
+        if seq is None:
+            seq = self._next_seq.get(avatar, 0)
+        self._next_seq[avatar] = seq + 1
+        pos = self._next
+        entry = Entry(pos, seq, frame, raw, wire, t, state)
+        cap = self.max_frames
+        if pos - self._first >= cap:
+            self._first += 1
+            self.overwritten += 1
+        self._slots[pos % cap] = entry
+        self._next = pos + 1
+        if self.max_seconds is not None:
+            horizon = t - self.max_seconds
+            while self._first < pos:
+                oldest = self._slots[self._first % cap]
+                if oldest is None or oldest.t >= horizon:
+                    break
+                self._slots[self._first % cap] = None
+                self._first += 1
+                self.overwritten += 1
+        return entry
+
+    @property
+    def first_position(self) -> int:
+        """Position of the oldest entry held (== next_position when empty)."""
+        return self._first
+
+    @property
+    def next_position(self) -> int:
+        """Position the next appended entry will get."""
+        return self._next
+
+    def __len__(self) -> int:
+        return self._next - self._first
+
+    def get(self, position: int) -> Entry | None:
+        """The entry at ``position``, or None if it was overwritten or is not there yet."""
+        if self._first <= position < self._next:
+            return self._slots[position % self.max_frames]
+        return None
+
+    def latest(self) -> Entry | None:
+        return self.get(self._next - 1)
+
+    def since(self, position: int) -> Iterator[Entry]:
+        """Entries from ``position`` (or the oldest held) to the newest, in order."""
+        for pos in range(max(position, self._first), self._next):
+            entry = self._slots[pos % self.max_frames]
+            if entry is not None:
+                yield entry
+
+    def recent(self, count: int, avatar: int | str | None = None) -> list[Entry]:
+        """The last ``count`` entries (of one avatar, by index or name), oldest first."""
+        out: list[Entry] = []
+        pos = self._next - 1
+        while pos >= self._first and len(out) < count:
+            entry = self._slots[pos % self.max_frames]
+            if entry is not None and matches_avatar(entry.frame, avatar):
+                out.append(entry)
+            pos -= 1
+        out.reverse()
+        return out
+
+    def statistics(self) -> dict[str, object]:
+        oldest = self.get(self._first)
+        newest = self.latest()
+        return {
+            "frames": len(self),
+            "max_frames": self.max_frames,
+            "max_seconds": self.max_seconds,
+            "overwritten": self.overwritten,
+            "first_position": self._first,
+            "next_position": self._next,
+            "span_s": (newest.t - oldest.t) if oldest and newest else 0.0,
+        }
+
+
+def matches_avatar(frame: Frame, avatar: int | str | None) -> bool:
+    """Whether ``frame`` belongs to the avatar filter (None: every avatar)."""
+    if avatar is None:
+        return True
+    if isinstance(avatar, int):
+        return frame.avatar == avatar
+    return frame.name == avatar

@@ -1,0 +1,296 @@
+"""The subscription grammar: one parser for every transport (subscriber-api.md section 1).
+
+A subscription arrives as a URL query string (WebSocket ``/stream?...``, a negotiated TCP
+client's first line, ``relay tap``) or as a mapping (a JSON object on TCP). Both go
+through :func:`parse_subscription`, which either returns a frozen :class:`Subscription`
+or raises :class:`SubscriptionError` naming the option, the value and what is allowed.
+
+Rules, in the order they are checked:
+
+1. Every key must be a known option, given once.
+2. Each value must parse (``rate`` a positive number, ``preroll`` a whole number no larger
+   than the ring, ``bones`` names, indices or groups of the source's skeleton, ...).
+3. The contract options go to :func:`relay.coords.parse_contract`; a ``ContractError`` is
+   re-raised as a ``SubscriptionError``. When the source's export is known, the contract
+   is also checked against it (``vectors=world`` needs sensor-global orientations).
+4. Impossible combinations are refused: ``binary`` and ``text`` carry Axis Neuron frames
+   as they are, so they take neither a bone or field filter nor a non-native contract.
+
+Subscribers whose :attr:`Subscription.variant` keys are equal receive the same bytes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Literal
+from urllib.parse import parse_qsl
+
+from relay.coords import (
+    CONTRACT_OPTIONS,
+    NATIVE,
+    Contract,
+    ContractError,
+    Converter,
+    Export,
+    parse_contract,
+)
+from relay.model import FIELD_NAMES
+from relay.skeleton import Skeleton, get_skeleton
+
+Format = Literal["json", "msgpack", "binary", "text"]
+Policy = Literal["latest", "sequential"]
+FORMATS: tuple[Format, ...] = ("json", "msgpack", "binary", "text")
+POLICIES: tuple[Policy, ...] = ("latest", "sequential")
+GROUPS = ("body", "fingers", "left-hand", "right-hand", "all")
+OWN_OPTIONS = ("format", "bones", "fields", "rate", "policy", "preroll", "avatar", "token")
+OPTIONS = (*OWN_OPTIONS, *CONTRACT_OPTIONS)
+MAX_RATE = 10_000.0
+
+
+class SubscriptionError(ValueError):
+    """An unknown, malformed or impossible subscription option (the subscriber's fault)."""
+
+    def __init__(self, option: str, value: str, allowed: str) -> None:
+        self.option = option
+        self.value = value
+        self.allowed = allowed
+        super().__init__(f"{option}={value!r}: {allowed}")
+
+    def to_dict(self) -> dict[str, str]:
+        """The error as the TCP error line and the HTTP 400 body show it."""
+        return {
+            "type": "error",
+            "option": self.option,
+            "value": self.value,
+            "allowed": self.allowed,
+            "message": str(self),
+        }
+
+
+Variant = tuple[str, Contract, tuple[int, ...] | None, tuple[str, ...]]
+"""(format, contract, bones or None for all, fields): equal variants share every byte."""
+
+
+@dataclass(frozen=True, slots=True)
+class Subscription:
+    """A resolved, validated subscription."""
+
+    format: Format = "json"
+    contract: Contract = NATIVE
+    bones: tuple[int, ...] | None = None
+    """Bone indices in the order the subscriber asked for them; None: all, in Calc order."""
+    bone_names: tuple[str, ...] | None = None
+    fields: tuple[str, ...] = FIELD_NAMES
+    """Chosen fields, in the canonical order of ``relay.model.FIELD_NAMES``."""
+    rate: float | None = None
+    """Frames per second wanted; None: the source rate."""
+    policy: Policy = "latest"
+    preroll: int = 0
+    avatar: int | str | None = None
+    """An avatar index, an avatar name, or None for every avatar."""
+    token: str | None = field(default=None, repr=False)
+    options: tuple[tuple[str, str], ...] = ()
+    """The options as given (without the token), for /api/status."""
+
+    @property
+    def variant(self) -> Variant:
+        """The key of everything that decides the bytes of a frame message."""
+        return (self.format, self.contract, self.bones, self.fields)
+
+    @property
+    def changes_nothing(self) -> bool:
+        """True when binary/text frames can be passed through byte for byte."""
+        return self.contract == NATIVE and self.bones is None and self.fields == FIELD_NAMES
+
+    def describe(self) -> dict[str, object]:
+        """The subscription's own options for the hello message (without the contract)."""
+        return {
+            "format": self.format,
+            "bones": list(self.bone_names) if self.bone_names is not None else None,
+            "fields": list(self.fields),
+            "rate": self.rate,
+            "policy": self.policy,
+            "preroll": self.preroll,
+            "avatar": self.avatar,
+        }
+
+
+def _pairs(options: str | Mapping[str, object]) -> list[tuple[str, str]]:
+    """Normalise a query string or a mapping to (key, text value) pairs."""
+    if isinstance(options, str):
+        text = options[1:] if options.startswith("?") else options
+        try:
+            return parse_qsl(text, keep_blank_values=True, strict_parsing=False)
+        except ValueError as exc:  # pragma: no cover - parse_qsl is lenient
+            raise SubscriptionError("query", text, str(exc)) from None
+    pairs: list[tuple[str, str]] = []
+    for key, value in options.items():
+        if not isinstance(key, str):
+            raise SubscriptionError(str(key), repr(value), "option names are strings")
+        pairs.append((key, _text(key, value)))
+    return pairs
+
+
+def _text(key: str, value: object) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return value
+    if isinstance(value, int | float):
+        return repr(value)
+    if isinstance(value, list | tuple) and all(
+        isinstance(v, str | int) and not isinstance(v, bool) for v in value
+    ):
+        return ",".join(str(v) for v in value)
+    raise SubscriptionError(key, repr(value), "a string, a number or a list of names")
+
+
+def _choice(option: str, value: str, allowed: tuple[str, ...]) -> str:
+    if value not in allowed:
+        raise SubscriptionError(option, value, "one of " + ", ".join(allowed))
+    return value
+
+
+def _bones(value: str, skeleton: Skeleton) -> tuple[tuple[int, ...] | None, tuple[str, ...]]:
+    groups = skeleton.groups()
+    out: list[int] = []
+    n = len(skeleton)
+    allowed = f"bone names, indices 0-{n - 1}, or groups {' '.join(GROUPS)}"
+    items = [v.strip() for v in value.split(",")]
+    if not value or any(not v for v in items):
+        raise SubscriptionError("bones", value, allowed)
+    for item in items:
+        if item.lower() in groups:
+            picked: tuple[int, ...] = groups[item.lower()]
+        elif item.isdigit():
+            index = int(item)
+            if index >= n:
+                raise SubscriptionError("bones", value, f"{item} is out of range: {allowed}")
+            picked = (index,)
+        else:
+            try:
+                picked = (skeleton.index(item),)
+            except KeyError:
+                raise SubscriptionError(
+                    "bones", value, f"no bone {item!r} in the {skeleton.name} skeleton: {allowed}"
+                ) from None
+        out.extend(i for i in picked if i not in out)
+    if not out:
+        raise SubscriptionError("bones", value, f"selects no bone of this skeleton: {allowed}")
+    if out == list(range(n)):
+        return None, skeleton.bones
+    return tuple(out), tuple(skeleton.bones[i] for i in out)
+
+
+def _fields(value: str) -> tuple[str, ...]:
+    items = {v.strip() for v in value.split(",")}
+    unknown = sorted(items - set(FIELD_NAMES))
+    if not value or unknown:
+        raise SubscriptionError("fields", value, "comma-separated from " + " ".join(FIELD_NAMES))
+    return tuple(f for f in FIELD_NAMES if f in items)
+
+
+def _rate(value: str) -> float:
+    allowed = f"frames per second, a number above 0 and at most {MAX_RATE:g}"
+    try:
+        rate = float(value)
+    except ValueError:
+        raise SubscriptionError("rate", value, allowed) from None
+    if not (0.0 < rate <= MAX_RATE):  # also refuses nan
+        raise SubscriptionError("rate", value, allowed)
+    return rate
+
+
+def _preroll(value: str, max_preroll: int) -> int:
+    allowed = f"a whole number of frames from 0 to {max_preroll} (the ring's size)"
+    if not value.isdigit():
+        raise SubscriptionError("preroll", value, allowed)
+    n = int(value)
+    if n > max_preroll:
+        raise SubscriptionError("preroll", value, allowed)
+    return n
+
+
+def _avatar(value: str) -> int | str:
+    if not value:
+        raise SubscriptionError("avatar", value, "an avatar index or name")
+    return int(value) if value.isdigit() else value
+
+
+def parse_subscription(
+    options: str | Mapping[str, object],
+    *,
+    transport: str = "ws",
+    skeleton: Skeleton | None = None,
+    export: Export | None = None,
+    max_preroll: int = 1024,
+) -> Subscription:
+    """Parse and validate ``options`` (a query string or a mapping).
+
+    ``skeleton`` is the source's bone table (bone names and groups resolve against it;
+    default the 59-bone legacy table), ``export`` what the source sends (when given, the
+    contract is checked against it), ``max_preroll`` the ring's size in frames.
+    ``transport`` (``ws`` or ``tcp``) only selects defaults; the grammar is the same.
+    """
+    del transport  # the same defaults on every transport (subscriber-api.md section 1)
+    skel = skeleton or get_skeleton("axis-neuron", 59)
+    values: dict[str, str] = {}
+    for key, value in _pairs(options):
+        if key not in OPTIONS:
+            raise SubscriptionError(key, value, "unknown option; options are " + " ".join(OPTIONS))
+        if key in values:
+            raise SubscriptionError(key, value, "given more than once")
+        values[key] = value
+
+    fmt = _choice("format", values.get("format", "json"), FORMATS)
+    contract_options = {k: v for k, v in values.items() if k in CONTRACT_OPTIONS}
+    try:
+        contract = parse_contract(contract_options)
+        if export is not None:
+            Converter(contract, export, skel)
+    except ContractError as exc:
+        raise SubscriptionError(exc.option, exc.value, exc.allowed) from None
+
+    bones: tuple[int, ...] | None = None
+    bone_names: tuple[str, ...] | None = skel.bones
+    if "bones" in values:
+        bones, bone_names = _bones(values["bones"], skel)
+    fields = _fields(values["fields"]) if "fields" in values else FIELD_NAMES
+    rate = _rate(values["rate"]) if "rate" in values else None
+    policy = _choice("policy", values.get("policy", "latest"), POLICIES)
+    preroll = _preroll(values["preroll"], max_preroll) if "preroll" in values else 0
+    avatar = _avatar(values["avatar"]) if "avatar" in values else None
+    token = values.get("token")
+
+    if fmt in ("binary", "text"):
+        why = "carries Axis Neuron frames as they are"
+        if bones is not None:
+            raise SubscriptionError(
+                "bones", values["bones"], f"not with format={fmt}, which {why}"
+            )
+        if fields != FIELD_NAMES:
+            raise SubscriptionError(
+                "fields", values["fields"], f"not with format={fmt}, which {why}"
+            )
+        if contract != NATIVE:
+            key = next(iter(contract_options), "coords")
+            raise SubscriptionError(
+                key,
+                contract_options.get(key, ""),
+                f"only the native contract with format={fmt}, which {why}",
+            )
+
+    return Subscription(
+        format=fmt,  # type: ignore[arg-type]
+        contract=contract,
+        bones=bones,
+        bone_names=bone_names,
+        fields=fields,
+        rate=rate,
+        policy=policy,  # type: ignore[arg-type]
+        preroll=preroll,
+        avatar=avatar,
+        token=token,
+        options=tuple((k, v) for k, v in values.items() if k != "token"),
+    )

@@ -1,0 +1,143 @@
+"""Rendering a frame for a variant: keys, values, float32, passthrough, dropped."""
+
+from __future__ import annotations
+
+import struct
+
+import msgpack
+import numpy as np
+import orjson
+import pytest
+from websockets.frames import Frame as WsFrame
+from websockets.frames import Opcode
+
+from relay import formats
+from relay.coords import Converted
+from relay.protocol.binary import encode_frame
+from relay.subscription import parse_subscription
+from tests.hub.frames import make_frame
+
+
+def _render(options: str, index: int = 7, wire: str = "binary") -> tuple[formats.Payload, object]:
+    sub = parse_subscription(options)
+    frame, raw = make_frame(index)
+    payload = formats.render(
+        sub.variant,
+        seq=3,
+        frame=frame,
+        raw=raw,
+        wire=wire,
+        t=1765640000.123456,
+        state="live",
+        converted=Converted(frame.data),
+    )
+    return payload, frame
+
+
+def test_json_keys_and_values() -> None:
+    payload, frame = _render("")
+    msg = orjson.loads(payload.data)
+    assert list(msg) == [
+        "type", "seq", "frame", "avatar", "name", "t", "dropped", "source",
+        "position", "velocity", "quaternion", "acceleration", "gyro", "contact",
+    ]  # fmt: skip
+    assert payload.text
+    assert (msg["type"], msg["seq"], msg["frame"], msg["avatar"], msg["name"]) == (
+        "frame", 3, 7, 0, "Avatar00",
+    )  # fmt: skip
+    assert msg["t"] == 1765640000.123456
+    assert msg["dropped"] == 0
+    assert msg["source"] == "live"
+    data = frame.data  # type: ignore[attr-defined]
+    # float32 written as float32 and read back exactly
+    assert np.array_equal(np.asarray(msg["position"], dtype=np.float32), data[:, 0:3])
+    assert np.array_equal(np.asarray(msg["quaternion"], dtype=np.float32), data[:, 6:10])
+    assert np.array_equal(np.asarray(msg["gyro"], dtype=np.float32), data[:, 13:16])
+    assert msg["contact"] == [1.0, 0.0]
+
+
+def test_json_bone_order_and_fields() -> None:
+    payload, frame = _render("bones=LeftHand,Hips&fields=quaternion,contact")
+    msg = orjson.loads(payload.data)
+    assert list(msg)[8:] == ["quaternion", "contact"]
+    data = frame.data  # type: ignore[attr-defined]
+    expected = data[[14, 0], 6:10]
+    assert np.array_equal(np.asarray(msg["quaternion"], dtype=np.float32), expected)
+
+
+def test_msgpack_is_the_same_map_in_float32() -> None:
+    payload, frame = _render("format=msgpack&fields=position,velocity")
+    assert not payload.text
+    msg = msgpack.unpackb(payload.data)
+    assert list(msg) == [
+        "type", "seq", "frame", "avatar", "name", "t", "dropped", "source", "position", "velocity",
+    ]  # fmt: skip
+    assert msg["t"] == 1765640000.123456  # float64: a float32 cannot hold it
+    data = frame.data  # type: ignore[attr-defined]
+    assert np.array_equal(np.asarray(msg["velocity"], dtype=np.float32), data[:, 3:6])
+    # per-bone floats are msgpack float32 (5 bytes each), not float64 (9 bytes)
+    assert 59 * 6 * 5 < len(payload.data) < 59 * 6 * 9
+    assert payload.data.count(b"\xca") >= 59 * 6
+
+
+@pytest.mark.parametrize("options", ["", "format=msgpack", "bones=Hips&fields=position"])
+@pytest.mark.parametrize("dropped", [1, 9, 12345])
+def test_dropped_splice_equals_a_fresh_render(options: str, dropped: int) -> None:
+    payload, _frame = _render(options)
+    spliced = payload.with_dropped(dropped)
+    decoded = orjson.loads(spliced) if payload.text else msgpack.unpackb(spliced)
+    base = orjson.loads(payload.data) if payload.text else msgpack.unpackb(payload.data)
+    assert decoded["dropped"] == dropped
+    base["dropped"] = dropped
+    assert decoded == base
+    assert payload.with_dropped(0) is payload.data
+
+
+def test_binary_passthrough_is_the_same_bytes_object() -> None:
+    payload, frame = _render("format=binary")
+    assert payload.data == encode_frame(frame)  # type: ignore[arg-type]
+    sub = parse_subscription("format=binary")
+    f, raw = make_frame(3)
+    got = formats.render(
+        sub.variant, seq=0, frame=f, raw=raw, wire="binary", t=0.0, state="live", converted=None
+    )
+    assert got.data is raw
+    assert got.with_dropped(5) is raw
+
+
+def test_text_passthrough_of_a_text_source() -> None:
+    sub = parse_subscription("format=text")
+    f, _raw = make_frame(3)
+    line = b"0 Avatar00 1 2 3 ||\n"
+    got = formats.render(
+        sub.variant, seq=0, frame=f, raw=line, wire="text", t=0.0, state="live", converted=None
+    )
+    assert got.data is line
+
+
+def test_binary_from_a_text_source_is_encoded() -> None:
+    sub = parse_subscription("format=binary")
+    f, raw = make_frame(3)
+    got = formats.render(
+        sub.variant, seq=0, frame=f, raw=b"text", wire="text", t=0.0, state="live", converted=None
+    )
+    assert got.data == raw
+
+
+@pytest.mark.parametrize("size", [0, 1, 125, 126, 65535, 65536, 70000])
+@pytest.mark.parametrize("text", [True, False])
+def test_websocket_frame_matches_the_websockets_library(size: int, text: bool) -> None:
+    payload = (b"x" * size) if text else bytes(range(256)) * (size // 256) + bytes(size % 256)
+    ours = formats.websocket_frame(payload, text)
+    theirs = WsFrame(Opcode.TEXT if text else Opcode.BINARY, payload).serialize(mask=False)
+    assert ours == theirs
+
+
+def test_tcp_framing() -> None:
+    assert formats.TCP.frame(b"{}", True, "json") == b"{}\n"
+    assert formats.TCP.frame(b"\x80", False, "msgpack") == b"\x80"
+    assert formats.TCP.control({"type": "status"}, "binary") is None
+    assert formats.TCP.control({"type": "status"}, "json") == b'{"type":"status"}\n'
+    ws = formats.WEBSOCKET.control({"type": "status"}, "msgpack")
+    assert ws[0] == 0x82 and msgpack.unpackb(ws[2:]) == {"type": "status"}
+    assert struct.unpack("!B", formats.WEBSOCKET.control({"a": 1}, "binary")[:1])[0] == 0x81

@@ -1,0 +1,158 @@
+"""The subscription grammar (subscriber-api.md section 1): good and bad options."""
+
+from __future__ import annotations
+
+import pytest
+
+from relay.coords import NATIVE
+from relay.model import FIELD_NAMES
+from relay.skeleton import get_skeleton
+from relay.subscription import SubscriptionError, parse_subscription
+
+
+def test_defaults() -> None:
+    sub = parse_subscription("")
+    assert sub.format == "json"
+    assert sub.contract == NATIVE
+    assert sub.bones is None
+    assert sub.fields == FIELD_NAMES
+    assert (sub.rate, sub.policy, sub.preroll, sub.avatar, sub.token) == (
+        None,
+        "latest",
+        0,
+        None,
+        None,
+    )
+    assert sub.changes_nothing
+
+
+def test_query_string_and_mapping_mean_the_same() -> None:
+    text = parse_subscription(
+        "?format=msgpack&bones=Hips,3,left-hand&fields=quaternion,position&rate=30"
+        "&policy=sequential&preroll=5&avatar=1&token=abc"
+    )
+    mapping = parse_subscription(
+        {
+            "format": "msgpack",
+            "bones": ["Hips", 3, "left-hand"],
+            "fields": "quaternion,position",
+            "rate": 30,
+            "policy": "sequential",
+            "preroll": 5,
+            "avatar": 1,
+            "token": "abc",
+        }
+    )
+    assert text == mapping
+    skel = get_skeleton("axis-neuron", 59)
+    left = skel.groups()["left-hand"]
+    assert text.bones == (0, 3, *left)
+    assert text.bone_names == ("Hips", "RightFoot", *(skel.bones[i] for i in left))
+    # canonical field order, whatever order was asked
+    assert text.fields == ("position", "quaternion")
+    assert text.rate == 30.0
+    assert text.preroll == 5
+    assert text.avatar == 1
+    assert text.token == "abc"
+    assert ("token", "abc") not in text.options
+
+
+def test_bones_keep_the_order_asked_and_drop_repeats() -> None:
+    sub = parse_subscription("bones=LeftHand,hips,14,0")
+    assert sub.bones == (14, 0)
+    assert sub.bone_names == ("LeftHand", "Hips")
+
+
+def test_bones_all_is_no_filter() -> None:
+    assert parse_subscription("bones=all").bones is None
+    assert parse_subscription("bones=body").bones == tuple(range(21))
+    assert parse_subscription("bones=fingers").bones == tuple(range(21, 59))
+
+
+def test_avatar_by_name() -> None:
+    assert parse_subscription("avatar=Avatar00").avatar == "Avatar00"
+    assert parse_subscription("avatar=2").avatar == 2
+
+
+def test_same_options_share_a_variant_whatever_the_delivery() -> None:
+    a = parse_subscription("bones=Hips,RightUpLeg&fields=position")
+    b = parse_subscription(
+        {"fields": "position", "bones": "0,1", "rate": "30", "policy": "sequential"}
+    )
+    c = parse_subscription("bones=Hips,RightUpLeg&fields=position,velocity")
+    assert a.variant == b.variant
+    assert hash(a.variant) == hash(b.variant)
+    assert a.variant != c.variant
+    assert {a.variant, b.variant, c.variant} == {a.variant, c.variant}
+
+
+@pytest.mark.parametrize(
+    ("options", "option"),
+    [
+        ("colour=red", "colour"),
+        ("format=xml", "format"),
+        ("format=json&format=msgpack", "format"),
+        ("bones=Tail", "bones"),
+        ("bones=59", "bones"),
+        ("bones=", "bones"),
+        ("bones=Hips,,Head", "bones"),
+        ("fields=position,smell", "fields"),
+        ("fields=", "fields"),
+        ("rate=0", "rate"),
+        ("rate=-5", "rate"),
+        ("rate=fast", "rate"),
+        ("rate=nan", "rate"),
+        ("rate=inf", "rate"),
+        ("policy=newest", "policy"),
+        ("preroll=-1", "preroll"),
+        ("preroll=2.5", "preroll"),
+        ("preroll=1025", "preroll"),
+        ("avatar=", "avatar"),
+        ("format=binary&bones=Hips", "bones"),
+        ("format=text&fields=position", "fields"),
+        ("coords=nowhere", "coords"),
+    ],
+)
+def test_bad_options_are_refused_by_name(options: str, option: str) -> None:
+    with pytest.raises(SubscriptionError) as info:
+        parse_subscription(options)
+    err = info.value
+    assert err.option == option
+    assert option in str(err)
+    assert err.allowed
+    assert err.to_dict()["option"] == option
+
+
+def test_binary_refuses_a_non_native_contract() -> None:
+    # whatever the coordinates module accepts, binary never carries a converted frame
+    try:
+        parse_subscription("coords=unity")
+    except SubscriptionError:
+        pytest.skip("coords=unity is not implemented by relay.coords yet")
+    with pytest.raises(SubscriptionError) as info:
+        parse_subscription("format=binary&coords=unity")
+    assert info.value.option == "coords"
+
+
+def test_preroll_bound_follows_the_ring() -> None:
+    assert parse_subscription("preroll=10", max_preroll=10).preroll == 10
+    with pytest.raises(SubscriptionError) as info:
+        parse_subscription("preroll=11", max_preroll=10)
+    assert "10" in info.value.allowed
+
+
+def test_bones_resolve_against_the_source_skeleton() -> None:
+    body = get_skeleton("axis-neuron", 21)
+    with pytest.raises(SubscriptionError):
+        parse_subscription("bones=RightHandThumb1", skeleton=body)
+    studio = get_skeleton("axis-studio", 59)
+    assert parse_subscription("bones=Neck1", skeleton=studio).bones == (16,)
+    with pytest.raises(SubscriptionError):
+        parse_subscription("bones=Spine3", skeleton=studio)
+
+
+@pytest.mark.parametrize("value", [{"a": 1}, [1.5], None, [True]])
+def test_mapping_values_of_the_wrong_type(value: object) -> None:
+    with pytest.raises(SubscriptionError) as info:
+        parse_subscription({"bones": value})
+    assert info.value.option == "bones"
