@@ -1,16 +1,396 @@
-"""Command module: filled in by its issue (see relay/cli.py for the interface)."""
+"""Typed configuration: one TOML file, frozen settings, errors by path; ``relay check-config``.
+
+The file is ``config/relay.toml`` (every option shown and explained there). It is parsed
+with msgspec into frozen structs that reject unknown keys; every error names the key's
+path and what was expected::
+
+    $.source.url: Expected `str`, got `int`
+    $.limits.surprise: unknown key (allowed: max_connections, ...)
+
+Command-line flags override the file (:func:`apply_overrides`). Nothing here opens a
+socket: secrets (token files, environment variables) and TLS files are resolved by
+``relay.security`` at start-up and, for ``check-config``, to validate them.
+"""
 
 from __future__ import annotations
 
 import argparse
+import re
 import sys
+import tomllib
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Annotated, Any, Literal, get_args, get_origin
+
+import msgspec
+
+from relay.security import DEFAULT_ORIGINS
+
+DEFAULT_SOURCE = "sim://?bones=59&rate=120&motion=walk&avatars=1"
+DEFAULT_WS = "127.0.0.1:7300"
+
+_HOSTPORT = re.compile(
+    r"^(?:\[(?P<v6>[0-9A-Fa-f:.]+)\]|(?P<host>[^:\[\]/?#\s]*)):(?P<port>\d{1,5})$"
+)
+
+
+class ConfigError(Exception):
+    """A configuration that cannot be used; the message names the key path."""
+
+
+def parse_hostport(value: str) -> tuple[str, int]:
+    """``HOST:PORT`` (``[v6]:PORT`` for IPv6; port 0 = any free port) as (host, port)."""
+    m = _HOSTPORT.match(value)
+    if m is None:
+        raise ValueError(f"expected HOST:PORT (e.g. 127.0.0.1:7300), got {value!r}")
+    port = int(m["port"])
+    if port > 65535:
+        raise ValueError(f"port {port} is out of range 0-65535")
+    host = m["v6"] if m["v6"] is not None else m["host"]
+    return host or "127.0.0.1", port
+
+
+def _check_listen(value: str) -> None:
+    try:
+        parse_hostport(value)
+    except ValueError as exc:
+        raise ValueError(f"listen: {exc}") from None
+
+
+class ExportSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """What the source sends (coordinates.md section 1): nothing in a frame says it."""
+
+    orientation: Literal[
+        "sensor-global", "bone-global", "bone-local", "bvh-global", "bvh-local"
+    ] = "sensor-global"
+    acceleration: Literal["sensor", "global"] = "sensor"
+    gyro: Literal["sensor", "global"] = "sensor"
+    gravity: Literal["up", "down"] = "up"
+
+
+class SourceSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    url: str = DEFAULT_SOURCE
+    format: Literal["auto", "binary", "text"] = "auto"
+    skeleton: Literal["axis-neuron", "axis-studio"] = "axis-neuron"
+    export: ExportSettings = ExportSettings()
+
+    def __post_init__(self) -> None:
+        if "://" not in self.url:
+            raise ValueError(
+                f"url: expected a source URL such as tcp://HOST:PORT or sim://, got {self.url!r}"
+            )
+
+
+class RingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    capacity: Annotated[int, msgspec.Meta(ge=2, le=1_000_000)] = 1024
+    """Recent frames held (all avatars together): preroll and sequential catch-up."""
+
+
+class TLSSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    cert: Annotated[str, msgspec.Meta(min_length=1)]
+    key: Annotated[str, msgspec.Meta(min_length=1)]
+
+
+class WebSocketSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    listen: str = DEFAULT_WS
+    tls: TLSSettings | None = None
+
+    def __post_init__(self) -> None:
+        _check_listen(self.listen)
+
+
+class TCPListenerSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    listen: str
+    profile: str | None = None
+    """Fixed profile as subscription options (``format=binary``); absent = negotiated."""
+    tls: TLSSettings | None = None
+
+    def __post_init__(self) -> None:
+        _check_listen(self.listen)
+        if self.profile is not None and ("=" not in self.profile or "?" in self.profile):
+            raise ValueError(
+                "profile: expected subscription options as a query string without '?', "
+                f"e.g. 'format=binary', got {self.profile!r}"
+            )
+
+
+class SecuritySettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    tokens: tuple[Annotated[str, msgspec.Meta(min_length=1)], ...] = ()
+    token_file: str | None = None
+    token_env: Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z_][A-Za-z0-9_]*$")] | None = None
+    allowed_origins: tuple[str, ...] = DEFAULT_ORIGINS
+    require_origin: bool = False
+
+
+class LimitsSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    max_connections: Annotated[int, msgspec.Meta(ge=1)] = 1000
+    max_connections_per_address: Annotated[int, msgspec.Meta(ge=1)] = 100
+    max_message_bytes: Annotated[int, msgspec.Meta(ge=256)] = 64 * 1024
+    max_hello_bytes: Annotated[int, msgspec.Meta(ge=64)] = 4096
+    hello_timeout: Annotated[float, msgspec.Meta(gt=0, le=3600)] = 5.0
+
+
+class LoggingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    level: Literal["debug", "info", "warning", "error", "critical"] = "info"
+    format: Literal["text", "json"] = "text"
+    stats_interval: Annotated[float, msgspec.Meta(ge=0)] = 60.0
+    """Seconds between statistics lines; 0 turns them off."""
+
+
+class ShutdownSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    grace_period: Annotated[float, msgspec.Meta(gt=0, le=600)] = 10.0
+
+
+class Settings(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """Everything ``relay serve`` needs; ``Settings()`` is the no-configuration default."""
+
+    source: SourceSettings = SourceSettings()
+    ring: RingSettings = RingSettings()
+    websocket: WebSocketSettings = WebSocketSettings()
+    tcp: tuple[TCPListenerSettings, ...] = ()
+    security: SecuritySettings = SecuritySettings()
+    limits: LimitsSettings = LimitsSettings()
+    logging: LoggingSettings = LoggingSettings()
+    shutdown: ShutdownSettings = ShutdownSettings()
+
+
+# --- errors by path --------------------------------------------------------------------
+
+_AT = re.compile(r"^(?P<msg>.*?)(?: - at `(?P<path>[^`]*)`)?$", re.DOTALL)
+_UNKNOWN = re.compile(r"^Object contains unknown field `(?P<key>[^`]*)`$")
+_SEGMENT = re.compile(r"\.(\w+)|\[(\d+)\]")
+
+
+def _struct_at(path: str) -> type[msgspec.Struct] | None:
+    """The settings table found at ``path`` (``$.tcp[0]``), to list its keys."""
+    cls: Any = Settings
+    for name, _index in _SEGMENT.findall(path[1:]):
+        if not name:
+            continue
+        hints = {f.name: f.type for f in msgspec.structs.fields(cls)}
+        if name not in hints:
+            return None
+        cls = _table_type(hints[name])
+        if cls is None:
+            return None
+    return cls if isinstance(cls, type) and issubclass(cls, msgspec.Struct) else None
+
+
+def _table_type(tp: Any) -> type[msgspec.Struct] | None:
+    if isinstance(tp, type) and issubclass(tp, msgspec.Struct):
+        return tp
+    for arg in getattr(tp, "__args__", ()):
+        found = _table_type(arg)
+        if found is not None:
+            return found
+    return None
+
+
+def _literal_values(tp: Any) -> list[Any]:
+    if get_origin(tp) is Literal:
+        return list(get_args(tp))
+    return [v for arg in get_args(tp) for v in _literal_values(arg)]
+
+
+def _describe_error(exc: msgspec.ValidationError) -> str:
+    m = _AT.match(str(exc))
+    assert m is not None
+    msg, path = m["msg"], m["path"] or "$"
+    unknown = _UNKNOWN.match(msg)
+    if unknown:
+        cls = _struct_at(path)
+        allowed = ", ".join(cls.__struct_fields__) if cls else "?"
+        return f"{path}.{unknown['key']}: unknown key (allowed: {allowed})"
+    if msg.startswith("Invalid enum value"):
+        parent, _, field = path.rpartition(".")
+        cls = _struct_at(parent)
+        if cls is not None:
+            hints = {f.name: f.type for f in msgspec.structs.fields(cls)}
+            values = _literal_values(hints.get(field))
+            if values:
+                return f"{path}: {msg}; expected one of {', '.join(map(repr, values))}"
+    # __post_init__ messages start with the field's own name: fold it into the path
+    head, sep, rest = msg.partition(": ")
+    if sep and re.fullmatch(r"\w+", head):
+        return f"{path}.{head}: {rest}"
+    return f"{path}: {msg}"
+
+
+def parse_settings(data: Mapping[str, Any]) -> Settings:
+    """Settings from a decoded TOML document; ConfigError names the path."""
+    try:
+        return msgspec.convert(data, Settings)
+    except msgspec.ValidationError as exc:
+        raise ConfigError(_describe_error(exc)) from None
+
+
+def parse_toml(text: str, *, name: str = "<config>") -> Settings:
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{name}: not valid TOML: {exc}") from None
+    try:
+        return parse_settings(data)
+    except ConfigError as exc:
+        raise ConfigError(f"{name}: {exc}") from None
+
+
+def load_settings(path: str | Path | None) -> Settings:
+    """The settings in ``path``, or the defaults when there is no file."""
+    if path is None:
+        return Settings()
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{p}: not UTF-8 text: {exc}") from None
+    return parse_toml(text, name=str(p))
+
+
+def parse_tcp_flag(value: str) -> TCPListenerSettings:
+    """``--tcp HOST:PORT[?OPTIONS]``: with options a fixed profile, without negotiated."""
+    listen, sep, profile = value.partition("?")
+    try:
+        return TCPListenerSettings(listen=listen, profile=profile if sep else None)
+    except ValueError as exc:
+        raise ConfigError(f"--tcp {value}: {exc}") from None
+
+
+def apply_overrides(
+    settings: Settings,
+    *,
+    source: str | None = None,
+    ws: str | None = None,
+    tcp: Sequence[str] | None = None,
+    token_file: str | None = None,
+    log_level: str | None = None,
+    log_format: str | None = None,
+) -> Settings:
+    """The settings with command-line flags applied (a flag beats the file; ``--tcp``
+    replaces the file's TCP listeners)."""
+    s = settings
+    try:
+        if source is not None:
+            s = msgspec.structs.replace(s, source=msgspec.structs.replace(s.source, url=source))
+        if ws is not None:
+            try:
+                parse_hostport(ws)
+            except ValueError as exc:
+                raise ConfigError(f"--ws {ws}: {exc}") from None
+            s = msgspec.structs.replace(
+                s, websocket=msgspec.structs.replace(s.websocket, listen=ws)
+            )
+        if tcp:
+            s = msgspec.structs.replace(s, tcp=tuple(parse_tcp_flag(t) for t in tcp))
+        if token_file is not None:
+            s = msgspec.structs.replace(
+                s, security=msgspec.structs.replace(s.security, token_file=token_file)
+            )
+        if log_level is not None or log_format is not None:
+            s = msgspec.structs.replace(
+                s,
+                logging=msgspec.structs.replace(
+                    s.logging,
+                    level=log_level or s.logging.level,
+                    format=log_format or s.logging.format,
+                ),
+            )
+        # replace() skips validation: round-trip once so a bad flag fails like bad TOML
+        return msgspec.convert(msgspec.to_builtins(s), Settings)
+    except msgspec.ValidationError as exc:
+        raise ConfigError(f"command line: {_describe_error(exc)}") from None
+    except ValueError as exc:
+        raise ConfigError(f"command line: {exc}") from None
+
+
+# --- printing the resolved settings -----------------------------------------------------
+
+
+def redacted(settings: Settings) -> dict[str, Any]:
+    """The settings as plain data, with secrets replaced."""
+    data: dict[str, Any] = msgspec.to_builtins(settings)
+    sec = data["security"]
+    sec["tokens"] = ["<redacted>" for _ in sec["tokens"]]
+    return data
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(type(value))
+
+
+def _toml_table(prefix: str, table: Mapping[str, Any], out: list[str], *, array: bool) -> None:
+    out.append(f"[[{prefix}]]" if array else f"[{prefix}]")
+    subtables = []
+    for key, value in table.items():
+        if value is None:
+            out.append(f"# {key} = (not set)")
+        elif isinstance(value, dict):
+            subtables.append((key, value))
+        else:
+            out.append(f"{key} = {_toml_value(value)}")
+    for key, value in subtables:
+        out.append("")
+        _toml_table(f"{prefix}.{key}", value, out, array=False)
+
+
+def to_toml(settings: Settings) -> str:
+    """The resolved settings as a TOML document (secrets redacted) that parses back."""
+    data = redacted(settings)
+    out: list[str] = []
+    for key, value in data.items():
+        if isinstance(value, list | tuple):
+            if not value:
+                out.append(f"# [[{key}]]: none")
+                out.append("")
+            for item in value:
+                _toml_table(key, item, out, array=True)
+                out.append("")
+        else:
+            _toml_table(key, value, out, array=False)
+            out.append("")
+    return "\n".join(out).rstrip() + "\n"
+
+
+# --- relay check-config ---------------------------------------------------------------
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
-    """Add this command's options."""
+    parser.description = (
+        "Validate a relay configuration file and print the resolved settings (defaults "
+        "filled in, secrets redacted). Also checks what start-up would: the token file or "
+        "environment variable, and the TLS certificates and keys. Exit status: 0 valid, "
+        "2 invalid (the message names the key path)."
+    )
+    parser.add_argument("file", metavar="FILE", help="the TOML configuration file")
+    parser.add_argument(
+        "--json", action="store_true", help="print the resolved settings as JSON instead of TOML"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the command; the exit code."""
-    print("not implemented yet", file=sys.stderr)
-    return 2
+    from relay import security
+
+    try:
+        settings = load_settings(args.file)
+        summary = security.validate(settings)
+    except ConfigError as exc:
+        where = "" if str(exc).startswith(str(args.file)) else f"{args.file}: "
+        print(f"relay check-config: invalid: {where}{exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        sys.stdout.write(msgspec.json.format(msgspec.json.encode(redacted(settings))).decode())
+        sys.stdout.write("\n")
+    else:
+        sys.stdout.write(to_toml(settings))
+    print(f"relay check-config: {args.file}: valid; {summary}", file=sys.stderr)
+    return 0
