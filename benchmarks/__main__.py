@@ -1,0 +1,435 @@
+"""``python -m benchmarks``: every benchmark of the relay in one command, one table.
+
+- the codec and coordinate micro-benchmarks (``benchmarks/bench_codec.py``,
+  ``benchmarks/bench_coords.py``: their ``run(quick)``), when present;
+- the fan-out benchmark (``benchmarks/fanout.py``): the relay, the naive relay and the wire's
+  limit (Python and C), each a separate process fed at 120 Hz with 59-bone frames, with a
+  load generator in another process, over WebSocket and TCP, N subscribers escalating until
+  clearly past capacity; a subscriber that never reads beside 500 normal ones; with
+  ``--soak`` a 60 s run at 1,000 subscribers watching the relay's memory.
+
+``--quick``: a short smoke run (tiny N, 2 s windows). ``--json PATH``: write every figure.
+``--only SCENARIO`` (repeatable) restricts the fan-out scenarios.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import platform
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from typing import Any
+
+from benchmarks import fanout
+from benchmarks.fanout import (
+    IDENTICAL,
+    MIX12,
+    NAIVE_NS,
+    NS,
+    TCP_IDENTICAL,
+    TCP_MIX,
+    Point,
+    Target,
+)
+
+MICRO = ("bench_codec", "bench_coords")
+
+
+def run_micro(quick: bool) -> tuple[list[dict[str, object]], list[str]]:
+    rows: list[dict[str, object]] = []
+    notes: list[str] = []
+    for name in MICRO:
+        try:
+            mod = importlib.import_module(f"benchmarks.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"benchmarks.{name}":
+                notes.append(f"benchmarks/{name}.py: absent, not run")
+            else:
+                notes.append(f"benchmarks/{name}.py: not run, it cannot import {exc.name}")
+            continue
+        try:
+            for row in mod.run(quick=quick):
+                rows.append({"benchmark": name, **row})
+        except Exception as exc:  # a broken micro-benchmark must not hide the others
+            notes.append(f"benchmarks/{name}.py: failed: {type(exc).__name__}: {exc}")
+    return rows, notes
+
+
+def print_micro(rows: Sequence[dict[str, object]], notes: Sequence[str]) -> None:
+    print("\n## Micro-benchmarks (codec, coordinates)\n")
+    if rows:
+        keys: list[str] = []
+        for r in rows:
+            for k in r:
+                if k not in keys:
+                    keys.append(k)
+        print("| " + " | ".join(keys) + " |")
+        print("|" + "---|" * len(keys))
+        for r in rows:
+            print("| " + " | ".join(str(r.get(k, "")) for k in keys) + " |")
+    for n in notes:
+        print(f"- {n}")
+
+
+def fmt(v: object, nd: int = 2) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.{nd}f}"
+    return str(v)
+
+
+def print_points(points: Sequence[Point]) -> None:
+    print("\n## Fan-out at 120 Hz, 59-bone frames\n")
+    print(
+        "| scenario | target | N | p50 ms | p99 ms | p99.9 ms | delivered | dropped in-band "
+        "| target CPU % | us/msg | VmHWM MB | loadgen CPU % | bytes/msg | ok |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for p in points:
+        r = p.result
+        if "error" in r:
+            print(f"| {p.scenario} | {p.target} | {p.n} | error: {r['error']} |")
+            continue
+        nbytes = [v.get("mean_bytes") for v in r.get("variants", []) if v.get("mean_bytes")]
+        mean_b = round(sum(nbytes) / len(nbytes)) if nbytes else None
+        n = f"{p.n}" + (f"+{p.stuck} stuck" if p.stuck else "")
+        delivered = r.get("delivered")
+        print(
+            f"| {p.scenario} | {p.target} | {n} | {fmt(r.get('p50_ms'))} | "
+            f"{fmt(r.get('p99_ms'))} | {fmt(r.get('p999_ms'))} | "
+            f"{fmt(100 * delivered if delivered is not None else None, 2)}% | "
+            f"{r.get('dropped_in_band')} | {fmt(r.get('target_cpu_pct'), 1)} | "
+            f"{fmt(r.get('target_us_per_msg'))} | {fmt(r.get('vmhwm_mb'), 1)} | "
+            f"{fmt(r.get('loadgen_cpu_pct'), 1)} | {mean_b} | {'yes' if p.ok else 'no'} |"
+        )
+
+
+def by(points: Sequence[Point], scenario: str, target: str) -> list[Point]:
+    return [p for p in points if p.scenario == scenario and p.target == target and not p.stuck]
+
+
+def at(points: Sequence[Point], scenario: str, target: str, n: int) -> Point | None:
+    for p in by(points, scenario, target):
+        if p.n == n and "error" not in p.result:
+            return p
+    return None
+
+
+def summarize(points: Sequence[Point], extra: dict[str, Any]) -> dict[str, Any]:
+    """Capacities side by side and the issue's targets."""
+    summary: dict[str, Any] = {"capacity": {}, "targets": []}
+    scenarios = sorted({p.scenario for p in points if not p.stuck and p.scenario != "soak"})
+    for sc in scenarios:
+        summary["capacity"][sc] = {
+            t: fanout.capacity(by(points, sc, t)) for t in sorted({p.target for p in points
+                                                                   if p.scenario == sc})
+        }  # fmt: skip
+    targets: list[dict[str, Any]] = summary["targets"]
+
+    def add(name: str, value: str, ok: bool | None) -> None:
+        targets.append(
+            {"target": name, "measured": value, "met": None if ok is None else bool(ok)}
+        )
+
+    for sc in ("ws-mix12", "ws-identical", "tcp-identical", "tcp-mix8"):
+        cap = summary["capacity"].get(sc)
+        if not cap or "relay" not in cap:
+            continue
+        limit_name = max(
+            (t for t in cap if t.startswith("wirelimit")), key=lambda t: cap[t], default=None
+        )
+        if limit_name:
+            lim = cap[limit_name]
+            add(
+                f"{sc}: relay capacity >= 90% of the wire limit's",
+                f"relay {cap['relay']} vs {limit_name} {lim}",
+                cap["relay"] >= 0.9 * lim if lim else None,
+            )
+        if "naive" in cap:
+            add(
+                f"{sc}: relay capacity >= 10x the naive relay's",
+                f"relay {cap['relay']} vs naive {cap['naive']}",
+                cap["relay"] >= 10 * cap["naive"] if cap["naive"] else cap["relay"] > 0,
+            )
+        # CPU per message at every N both measured, quoted at the largest common N.
+        if limit_name:
+            common = [
+                (p.n, p, q)
+                for p in by(points, sc, "relay")
+                if (q := at(points, sc, limit_name, p.n)) is not None
+                and p.result.get("target_us_per_msg")
+                and q.result.get("target_us_per_msg")
+                and p.ok
+            ]
+            if common:
+                n, p, q = max(common, key=lambda c: c[0])
+                ratio = p.result["target_us_per_msg"] / q.result["target_us_per_msg"]
+                add(
+                    f"{sc}: relay CPU per message <= 1.5x the limit's (N={n})",
+                    f"{p.result['target_us_per_msg']} vs {q.result['target_us_per_msg']} us "
+                    f"= {ratio:.2f}x",
+                    ratio <= 1.5,
+                )
+    r1000 = at(points, "ws-mix12", "relay", 1000)
+    l1000 = None
+    for name in ("wirelimit-c", "wirelimit-py"):
+        q = at(points, "ws-mix12", name, 1000)
+        if q is not None and (l1000 is None or (q.result.get("p99_ms") or 1e9)
+                              < (l1000.result.get("p99_ms") or 1e9)):  # fmt: skip
+            l1000 = q
+    if r1000 is not None:
+        d = r1000.result.get("delivered") or 0.0
+        add("ws-mix12 at 1,000: >= 99.9% delivered", f"{100 * d:.2f}%", d >= 0.999)
+        if l1000 is not None:
+            rp, lp = r1000.result.get("p99_ms"), l1000.result.get("p99_ms")
+            if rp is not None and lp:
+                add(
+                    "ws-mix12 at 1,000: p99 within 1.25x the limit's",
+                    f"{rp} vs {lp} ms ({l1000.target}) = {rp / lp:.2f}x",
+                    rp <= 1.25 * lp,
+                )
+    stuck = [p for p in points if p.scenario == "slow-subscriber"]
+    base = next((p for p in stuck if not p.stuck), None)
+    slow = next((p for p in stuck if p.stuck), None)
+    if base and slow and base.result.get("p99_ms") is not None:
+        d = (slow.result.get("p99_ms") or 1e9) - base.result["p99_ms"]
+        add(
+            f"one never-reading subscriber beside {base.n}: p99 moves < 1 ms",
+            f"{base.result['p99_ms']} -> {slow.result.get('p99_ms')} ms ({d:+.2f})",
+            abs(d) < 1.0,
+        )
+    if "soak" in extra:
+        s = extra["soak"]
+        add("soak: no memory growth over the run", s.get("verdict", "-"), s.get("ok"))
+    return summary
+
+
+def print_summary(summary: dict[str, Any]) -> None:
+    print("\n## Capacity (largest N with p99 <= 8.3 ms and >= 99.9% delivered)\n")
+    cap = summary["capacity"]
+    names = sorted({t for c in cap.values() for t in c})
+    print("| scenario | " + " | ".join(names) + " |")
+    print("|---|" + "---|" * len(names))
+    for sc, c in cap.items():
+        print(f"| {sc} | " + " | ".join(str(c.get(t, "-")) for t in names) + " |")
+    print("\n## Targets\n")
+    print("| target | measured | met |")
+    print("|---|---|---|")
+    for t in summary["targets"]:
+        met = {True: "yes", False: "**no**", None: "-"}[t["met"]]
+        print(f"| {t['target']} | {t['measured']} | {met} |")
+
+
+def soak_verdict(p: Point) -> dict[str, Any]:
+    samples = p.result.get("rss_kb_samples") or []
+    if len(samples) < 4:
+        return {"verdict": "too few samples", "ok": None}
+    k = max(1, len(samples) // 4)
+    first = sorted(s[1] for s in samples[:k])[k // 2]
+    last = sorted(s[1] for s in samples[-k:])[k // 2]
+    growth = (last - first) / 1024
+    ok = growth < max(2.0, 0.02 * first / 1024)
+    return {
+        "verdict": f"VmRSS {first / 1024:.1f} -> {last / 1024:.1f} MB over "
+        f"{samples[-1][0]:.0f} s ({growth:+.1f} MB)",
+        "ok": ok,
+        "samples": samples,
+    }
+
+
+def machine() -> dict[str, str]:
+    def sh(cmd: str) -> str:
+        try:
+            return subprocess.run(
+                cmd, shell=True, capture_output=True, text=True, check=False, timeout=10
+            ).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            return ""
+
+    return {
+        "nproc": sh("nproc"),
+        "lscpu": sh("lscpu | head -n 15"),
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+    }
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="short smoke run: tiny N, 2 s windows")
+    ap.add_argument("--json", metavar="PATH", help="write every figure to PATH")
+    ap.add_argument("--soak", action="store_true", help="add a 60 s run at 1,000 subscribers")
+    ap.add_argument(
+        "--only",
+        action="append",
+        metavar="SCENARIO",
+        help="ws-mix12, ws-identical, tcp-identical, tcp-mix8, slow-subscriber, soak, micro",
+    )
+    ap.add_argument(
+        "--targets",
+        default="relay,wirelimit-c,wirelimit-py,naive",
+        help="comma-separated targets (default: all)",
+    )
+    ap.add_argument("--ns", help="comma-separated N to escalate through (default 10..2000)")
+    ap.add_argument("--window", type=float, help="measurement window, s")
+    ap.add_argument("--warmup", type=float, help="warm-up, s")
+    args = ap.parse_args(argv)
+
+    quick = args.quick
+    only = set(args.only or [])
+    want = set(args.targets.split(","))
+
+    def enabled(name: str) -> bool:
+        return not only or name in only
+
+    t_start = time.monotonic()
+    out: dict[str, Any] = {"machine": machine(), "quick": quick, "notes": []}
+    notes: list[str] = out["notes"]
+
+    micro_rows: list[dict[str, object]] = []
+    if enabled("micro"):
+        print("running micro-benchmarks ...", file=sys.stderr, flush=True)
+        micro_rows, micro_notes = run_micro(quick)
+        out["micro"] = micro_rows
+        notes.extend(micro_notes)
+
+    ns = tuple(int(x) for x in args.ns.split(",")) if args.ns else ((5, 20) if quick else NS)
+    naive_ns = (2, 5) if quick else NAIVE_NS
+    window = args.window or (2.0 if quick else 6.0)
+    warmup = args.warmup or (1.0 if quick else 2.0)
+    must = 0 if quick else 1000
+
+    fanout.prepare()
+    targets: dict[str, Target] = {}
+    why = fanout.relay_available()
+    if why is None:
+        targets["relay"] = Target("relay", fanout.relay_command)
+    else:
+        notes.append(f"relay: not measured: {why}")
+    c = fanout.wirelimit_c_target()
+    if c is not None:
+        targets["wirelimit-c"] = c
+    else:
+        notes.append("wirelimit-c: not measured: no C compiler (cc) or it did not compile")
+    targets["wirelimit-py"] = Target("wirelimit-py", fanout.wirelimit_py_command)
+    targets["naive"] = Target("naive", fanout.naive_command, transports=("ws",))
+    targets = {k: v for k, v in targets.items() if k in want}
+
+    points: list[Point] = []
+    extra: dict[str, Any] = {}
+    feeder = fanout.start_feeder()
+    try:
+        mix: tuple[str, ...] = MIX12
+        tcp_mix: tuple[str, ...] = TCP_MIX
+        if "relay" in targets:
+            accepted = fanout.probe(targets["relay"], feeder, "ws", MIX12)
+            refused = {v: why for v, why in accepted.items() if why != "ok"}
+            out["relay_refused_variants"] = refused
+            if refused:
+                mix = tuple(v for v in MIX12 if v not in refused)
+                for v, w in refused.items():
+                    notes.append(f"relay refuses {v} ({w}): left out of the mix for every target")
+            if enabled("tcp-mix8"):
+                accepted = fanout.probe(targets["relay"], feeder, "tcp", TCP_MIX)
+                refused_t = {v: w for v, w in accepted.items() if w != "ok"}
+                if refused_t:
+                    tcp_mix = tuple(v for v in TCP_MIX if v not in refused_t)
+                    for v, w in refused_t.items():
+                        notes.append(f"relay TCP refuses {v} ({w}): left out of the TCP mix")
+        out["mix"] = list(mix)
+        out["tcp_mix"] = list(tcp_mix)
+
+        plan: list[tuple[str, str, tuple[str, ...], tuple[str, ...]]] = [
+            ("ws-mix12", "ws", mix, ("relay", "wirelimit-c", "wirelimit-py", "naive")),
+            ("ws-identical", "ws", IDENTICAL, ("relay", "wirelimit-c", "wirelimit-py")),
+            ("tcp-identical", "tcp", TCP_IDENTICAL, ("relay", "wirelimit-c", "wirelimit-py")),
+            ("tcp-mix8", "tcp", tcp_mix, ("relay", "wirelimit-c")),
+        ]
+        if quick:
+            plan = [plan[0], plan[2]]
+        for scenario, transport, variants, names in plan:
+            if not enabled(scenario):
+                continue
+            print(f"{scenario} ({len(variants)} variants)", file=sys.stderr, flush=True)
+            for name in names:
+                if name not in targets or transport not in targets[name].transports:
+                    continue
+                seq = naive_ns if name == "naive" else ns
+                points += fanout.escalate(
+                    targets[name],
+                    feeder,
+                    scenario,
+                    transport=transport,
+                    variants=variants,
+                    ns=seq,
+                    warmup=warmup,
+                    window=window,
+                    must_reach=0 if name in ("naive", "wirelimit-py") else must,
+                )
+
+        if enabled("slow-subscriber") and "relay" in targets:
+            n = 10 if quick else 500
+            print("slow-subscriber", file=sys.stderr, flush=True)
+            for stuck in (0, 1):
+                p = Point("slow-subscriber", "relay", "ws", mix, n, stuck=stuck)
+                fanout.measure(targets["relay"], feeder, p, warmup=warmup, window=window)
+                fanout.log(f"    stuck={stuck} -> {fanout.short(p)}")
+                points.append(p)
+
+        if args.soak and (enabled("soak") or not only) and "relay" in targets:
+            n = 10 if quick else 1000
+            dur = 10.0 if quick else 60.0
+            print(f"soak: {n} subscribers, {dur:.0f} s", file=sys.stderr, flush=True)
+            p = Point("soak", "relay", "ws", mix, n)
+            fanout.measure(
+                targets["relay"],
+                feeder,
+                p,
+                warmup=warmup,
+                window=dur,
+                rss_every=2.0 if quick else 5.0,
+            )
+            fanout.log(f"    -> {fanout.short(p)}")
+            points.append(p)
+            extra["soak"] = soak_verdict(p)
+            out["soak"] = extra["soak"]
+    finally:
+        fanout.stop(feeder.proc)
+
+    summary = summarize(points, extra)
+    out["points"] = [
+        {"scenario": p.scenario, "target": p.target, "transport": p.transport, "n": p.n,
+         "stuck": p.stuck, "variants": list(p.variants), "ok": p.ok, **p.result}
+        for p in points
+    ]  # fmt: skip
+    out["summary"] = summary
+    out["elapsed_s"] = round(time.monotonic() - t_start, 1)
+
+    m = out["machine"]
+    print(f"# relay benchmarks ({'quick' if quick else 'full'}): {m['date']}")
+    print(f"nproc {m['nproc']}, Python {m['python']}, {m['platform']}")
+    if micro_rows or enabled("micro"):
+        print_micro(micro_rows, [n for n in notes if n.startswith("benchmarks/")])
+    print_points(points)
+    print_summary(summary)
+    other = [n for n in notes if not n.startswith("benchmarks/")]
+    if other:
+        print("\n## Notes\n")
+        for note in other:
+            print(f"- {note}")
+    print(f"\nelapsed {out['elapsed_s']} s")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=1)
+        print(f"figures written to {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

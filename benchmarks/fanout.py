@@ -1,0 +1,438 @@
+"""Fan-out benchmark: the relay against a naive relay and the wire's limit, side by side.
+
+Every system under test ("target") is a separate process fed at 120 Hz with 59-bone binary
+frames by the feeder (``benchmarks/feeder.py``, its own process); the load generator
+(``benchmarks/loadgen.py``) is a third process. For each target and each N the orchestrator
+starts a fresh target, runs the load generator (connect, warm up, measure a window),
+reads the target's CPU (``/proc/PID/stat`` utime+stime at the window's start and end) and
+peak memory (``VmHWM``), and stops it.
+
+Targets:
+
+- ``relay``: ``relay serve --source tcp://feeder --ws ... --tcp ...?format=binary --tcp ...``;
+- ``naive``: ``benchmarks/naive.py`` (websockets, per-subscriber convert/encode/await);
+- ``wirelimit-py`` / ``wirelimit-c``: pre-encoded frames written to every socket
+  (``benchmarks/wirelimit.py``, ``benchmarks/wirelimit.c`` compiled with ``cc -O2``).
+
+Capacity = the largest N tested with p99 <= 8.3 ms (one frame interval) and >= 99.9% of the
+frames delivered.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from benchmarks.loadgen import raise_nofile
+
+ROOT = Path(__file__).resolve().parent.parent
+WORK = ROOT / "benchmarks" / "results"
+PY = sys.executable
+FRAME_INTERVAL_MS = 1000.0 / 120.0
+P99_BOUND_MS = FRAME_INTERVAL_MS
+DELIVERED_BOUND = 0.999
+CONTRACTS = ("native", "unity", "ros", "bvh")
+FORMATS = ("json", "msgpack", "binary")
+MIX12 = tuple(f"format={f}&coords={c}" for f in FORMATS for c in CONTRACTS)
+"""The 12-variant mix: 4 contracts x 3 formats; subscriber i takes variant i % 12."""
+IDENTICAL = ("format=json&coords=native",)
+TCP_MIX = tuple(f"format={f}&coords={c}" for f in ("json", "binary") for c in CONTRACTS)
+"""TCP mix (negotiated listener): msgpack is left out, a msgpack byte stream has no cheap
+framing for the load generator."""
+TCP_IDENTICAL = ("format=binary",)
+NS = (10, 100, 500, 750, 1000, 1500, 2000)
+NAIVE_NS = (1, 2, 5, 10, 20, 50, 100)
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+def cpu_seconds(pid: int) -> float:
+    """utime + stime of ``pid`` in seconds (``/proc/PID/stat`` fields 14 and 15)."""
+    text = Path(f"/proc/{pid}/stat").read_text()
+    fields = text[text.rindex(")") + 2 :].split()
+    return (int(fields[11]) + int(fields[12])) / CLK_TCK
+
+
+def status_kb(pid: int, key: str) -> int | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith(key + ":"):
+                return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def wait_port(port: int, proc: subprocess.Popen[bytes], timeout: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"exited with {proc.returncode} before listening on {port}")
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.5):
+                return
+        except OSError:
+            time.sleep(0.1)
+    raise RuntimeError(f"nothing listening on {port} after {timeout:.0f} s")
+
+
+def stop(proc: subprocess.Popen[bytes], grace: float = 5.0) -> None:
+    if proc.poll() is not None:
+        return
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(grace)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(5)
+
+
+@dataclass
+class Endpoints:
+    ws: int
+    tcp_fixed: int
+    tcp_negotiated: int
+
+
+@dataclass
+class Target:
+    """How to start one system under test."""
+
+    name: str
+    command: Callable[[int, Endpoints], list[str]]
+    transports: tuple[str, ...] = ("ws", "tcp")
+
+
+def relay_command(feeder: int, ep: Endpoints) -> list[str]:
+    return [
+        PY, "-m", "relay", "serve",
+        "--source", f"tcp://127.0.0.1:{feeder}",
+        "--ws", f"127.0.0.1:{ep.ws}",
+        "--tcp", f"127.0.0.1:{ep.tcp_fixed}?format=binary",
+        "--tcp", f"127.0.0.1:{ep.tcp_negotiated}",
+    ]  # fmt: skip
+
+
+def naive_command(feeder: int, ep: Endpoints) -> list[str]:
+    return [PY, "-m", "benchmarks.naive", "--source", f"tcp://127.0.0.1:{feeder}",
+            "--ws", f"127.0.0.1:{ep.ws}"]  # fmt: skip
+
+
+def wirelimit_py_command(feeder: int, ep: Endpoints) -> list[str]:
+    return [
+        PY, "-m", "benchmarks.wirelimit", "--source", f"tcp://127.0.0.1:{feeder}",
+        "--ws", f"127.0.0.1:{ep.ws}",
+        "--tcp", f"127.0.0.1:{ep.tcp_fixed}?format=binary",
+        "--tcp", f"127.0.0.1:{ep.tcp_negotiated}",
+    ]  # fmt: skip
+
+
+def wirelimit_c_target() -> Target | None:
+    from benchmarks.wirelimit import build_c, write_templates
+
+    exe = build_c(WORK / "build")
+    if exe is None:
+        return None
+    tpl = write_templates(WORK / "build")
+
+    def command(feeder: int, ep: Endpoints) -> list[str]:
+        # The C program has one TCP listener: a negotiated one (the fixed binary profile
+        # is a negotiated connection asking for format=binary, the same bytes after it).
+        return [
+            str(exe), str(feeder), str(ep.ws), str(ep.tcp_negotiated), "-",
+            str(tpl["json"][0]), str(tpl["json"][1]),
+            str(tpl["msgpack"][0]), str(tpl["msgpack"][1]),
+        ]  # fmt: skip
+
+    return Target("wirelimit-c", command)
+
+
+def relay_available() -> str | None:
+    """None when ``relay serve`` runs; otherwise why not."""
+    res = subprocess.run(
+        [PY, "-m", "relay", "serve", "--help"], capture_output=True, text=True, check=False,
+        cwd=ROOT, timeout=60,
+    )  # fmt: skip
+    if res.returncode != 0 or "--source" not in res.stdout:
+        return "relay serve is not implemented in this checkout (no --source option)"
+    return None
+
+
+@dataclass
+class Feeder:
+    proc: subprocess.Popen[bytes]
+    port: int
+
+
+def start_feeder() -> Feeder:
+    port = free_port()
+    proc = subprocess.Popen(
+        [PY, "-m", "benchmarks.feeder", "--listen", f"127.0.0.1:{port}", "--rate", "120",
+         "--bones", "59"],
+        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    wait_port(port, proc)
+    return Feeder(proc, port)
+
+
+@dataclass
+class Point:
+    """One measurement: a target, a transport, a mix, N subscribers."""
+
+    scenario: str
+    target: str
+    transport: str
+    variants: tuple[str, ...]
+    n: int
+    stuck: int = 0
+    result: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        r = self.result
+        p99 = r.get("p99_ms")
+        dlv = r.get("delivered")
+        return (
+            p99 is not None
+            and dlv is not None
+            and p99 <= P99_BOUND_MS
+            and dlv >= DELIVERED_BOUND
+            and r.get("connected") == self.n
+        )
+
+    @property
+    def clearly_past(self) -> bool:
+        r = self.result
+        p99 = r.get("p99_ms")
+        dlv = r.get("delivered")
+        return (
+            p99 is None
+            or dlv is None
+            or p99 > 2 * P99_BOUND_MS
+            or dlv < 0.99
+            or r.get("connected", 0) < self.n
+        )
+
+
+def log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def measure(
+    target: Target,
+    feeder: Feeder,
+    point: Point,
+    *,
+    warmup: float,
+    window: float,
+    grace: float = 1.0,
+    rss_every: float = 0.0,
+) -> dict[str, Any]:
+    """Run one point; fills and returns ``point.result``."""
+    ep = Endpoints(free_port(), free_port(), free_port())
+    WORK.mkdir(parents=True, exist_ok=True)
+    logf = (WORK / f"{target.name}.log").open("ab")
+    proc = subprocess.Popen(
+        target.command(feeder.port, ep), cwd=ROOT, stdout=logf, stderr=subprocess.STDOUT
+    )
+    result: dict[str, Any] = {}
+    try:
+        listen = ep.ws if point.transport == "ws" else ep.tcp_negotiated
+        wait_port(listen, proc)
+        if point.transport == "ws":
+            url = f"ws://127.0.0.1:{ep.ws}/stream"
+            extra: list[str] = []
+        elif point.variants == TCP_IDENTICAL and target.name != "wirelimit-c":
+            url = f"tcp://127.0.0.1:{ep.tcp_fixed}"
+            extra = []
+        else:
+            url = f"tcp://127.0.0.1:{ep.tcp_negotiated}"
+            extra = ["--negotiate"]
+        cmd = [
+            PY, "-m", "benchmarks.loadgen", "--url", url, "--n", str(point.n),
+            "--stuck", str(point.stuck), "--warmup", str(warmup), "--window", str(window),
+            "--grace", str(grace), *extra,
+        ]  # fmt: skip
+        for v in point.variants:
+            cmd += ["--variant", v]
+        result = run_loadgen(cmd, proc.pid, warmup + window + grace + 120, rss_every)
+        result["target_alive"] = proc.poll() is None
+        result["vmhwm_mb"] = round((status_kb(proc.pid, "VmHWM") or 0) / 1024, 1)
+        result["vmrss_mb"] = round((status_kb(proc.pid, "VmRSS") or 0) / 1024, 1)
+    except (RuntimeError, OSError, subprocess.SubprocessError, ValueError) as exc:
+        result = {"error": str(exc)}
+    finally:
+        stop(proc)
+        logf.close()
+    msgs = result.get("messages") or 0
+    cpu = result.get("target_cpu_s")
+    if cpu is not None:
+        result["target_cpu_pct"] = round(100 * cpu / window, 1)
+        result["target_us_per_msg"] = round(1e6 * cpu / msgs, 2) if msgs else None
+        lg = result.get("loadgen_cpu_s") or 0.0
+        result["loadgen_cpu_pct"] = round(100 * lg / window, 1)
+        result["loadgen_us_per_msg"] = round(1e6 * lg / msgs, 2) if msgs else None
+    point.result = result
+    return result
+
+
+def run_loadgen(
+    cmd: Sequence[str], target_pid: int, timeout: float, rss_every: float
+) -> dict[str, Any]:
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    lines: queue.Queue[tuple[str, float | None]] = queue.Queue()
+    marks: dict[str, float] = {}
+
+    def reader() -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            cpu = None
+            if line.startswith(("window-start", "window-end")):
+                try:
+                    cpu = cpu_seconds(target_pid)
+                except OSError:
+                    cpu = None
+            lines.put((line.rstrip("\n"), cpu))
+        lines.put(("", None))
+
+    th = threading.Thread(target=reader, daemon=True)
+    th.start()
+    deadline = time.monotonic() + timeout
+    last = ""
+    rss: list[tuple[float, int]] = []
+    in_window = False
+    next_rss = 0.0
+    try:
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise RuntimeError("load generator timed out")
+            try:
+                line, cpu = lines.get(timeout=min(left, 0.5))
+            except queue.Empty:
+                line, cpu = "\0", None
+            now = time.monotonic()
+            if in_window and rss_every and now >= next_rss:
+                kb = status_kb(target_pid, "VmRSS")
+                if kb is not None:
+                    rss.append((round(now - marks["t0"], 1), kb))
+                next_rss = now + rss_every
+            if line == "\0":
+                continue
+            if line == "":
+                break
+            if line.startswith("window-start"):
+                marks["cpu0"] = cpu if cpu is not None else float("nan")
+                marks["t0"] = now
+                in_window = True
+            elif line.startswith("window-end"):
+                marks["cpu1"] = cpu if cpu is not None else float("nan")
+                in_window = False
+            last = line
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+    result: dict[str, Any] = json.loads(last)
+    if "cpu0" in marks and "cpu1" in marks:
+        result["target_cpu_s"] = round(marks["cpu1"] - marks["cpu0"], 3)
+    if rss:
+        result["rss_kb_samples"] = rss
+    return result
+
+
+def probe(
+    target: Target, feeder: Feeder, transport: str, variants: Sequence[str]
+) -> dict[str, str]:
+    """Which variants ``target`` accepts (one subscriber each)."""
+    ep = Endpoints(free_port(), free_port(), free_port())
+    logf = (WORK / f"{target.name}.log").open("ab")
+    proc = subprocess.Popen(
+        target.command(feeder.port, ep), cwd=ROOT, stdout=logf, stderr=subprocess.STDOUT
+    )
+    try:
+        listen = ep.ws if transport == "ws" else ep.tcp_negotiated
+        wait_port(listen, proc)
+        scheme = "ws" if transport == "ws" else "tcp"
+        port = ep.ws if transport == "ws" else ep.tcp_negotiated
+        cmd = [PY, "-m", "benchmarks.loadgen", "--probe", "--url",
+               f"{scheme}://127.0.0.1:{port}/stream", "--n", "1"]  # fmt: skip
+        if transport == "tcp":
+            cmd.append("--negotiate")
+        for v in variants:
+            cmd += ["--variant", v]
+        res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120,
+                             check=False)  # fmt: skip
+        out: dict[str, str] = json.loads(res.stdout.strip().splitlines()[-1])["probe"]
+        return out
+    finally:
+        stop(proc)
+        logf.close()
+
+
+def escalate(
+    target: Target,
+    feeder: Feeder,
+    scenario: str,
+    *,
+    transport: str,
+    variants: tuple[str, ...],
+    ns: Sequence[int],
+    warmup: float,
+    window: float,
+    must_reach: int = 0,
+) -> list[Point]:
+    """Measure increasing N; stop once clearly past capacity (after ``must_reach``)."""
+    points: list[Point] = []
+    fails = 0
+    for n in ns:
+        p = Point(scenario, target.name, transport, variants, n)
+        log(f"  {scenario:<14} {target.name:<13} {transport:<3} N={n:<5} ...")
+        measure(target, feeder, p, warmup=warmup, window=window)
+        log(f"    -> {short(p)}")
+        points.append(p)
+        fails = 0 if p.ok else fails + 1
+        if n >= must_reach and (p.clearly_past or fails >= 2):
+            break
+    return points
+
+
+def short(p: Point) -> str:
+    r = p.result
+    if "error" in r:
+        return f"error: {r['error']}"
+    return (
+        f"p50 {r.get('p50_ms')} p99 {r.get('p99_ms')} p99.9 {r.get('p999_ms')} ms, "
+        f"delivered {r.get('delivered')}, cpu {r.get('target_cpu_pct')}% "
+        f"({r.get('target_us_per_msg')} us/msg), loadgen {r.get('loadgen_cpu_pct')}%"
+    )
+
+
+def capacity(points: Sequence[Point]) -> int:
+    ok = [p.n for p in points if p.ok]
+    return max(ok) if ok else 0
+
+
+def prepare() -> None:
+    raise_nofile()
+    WORK.mkdir(parents=True, exist_ok=True)
+    for f in WORK.glob("*.log"):
+        f.unlink()
