@@ -16,6 +16,7 @@ PURE = [
     "formats.py",
     "subscription.py",
     "ring.py",
+    "motion",
 ]
 FORBIDDEN = {"asyncio", "socket", "serial", "websockets", "selectors", "nats", "time"}
 

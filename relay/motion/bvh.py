@@ -1,0 +1,158 @@
+"""A small BVH reader (hierarchy, offsets, channels, motion) and the packaged recording.
+
+``relay/data/axis-neuron-arm.bvh`` is a real Axis Neuron recording (MIT, see
+``axis-neuron-arm.LICENSE`` beside it): legacy skeleton, 59 joints, root position plus
+``Yrotation Xrotation Zrotation`` in degrees for every joint, 2156 frames at 0.008 s.
+BVH axes: X = the performer's left, Y = up, Z = forward; lengths in cm.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from importlib import resources
+
+import numpy as np
+from numpy.typing import NDArray
+
+RECORDING = "axis-neuron-arm.bvh"
+
+
+@dataclass(frozen=True, slots=True)
+class BvhJoint:
+    name: str
+    parent: int
+    """Index of the parent joint in BVH order (-1 for the root)."""
+    offset: tuple[float, float, float]
+    """Offset from the parent's origin, in the parent's axes (cm)."""
+    channels: tuple[str, ...]
+    end_site: tuple[float, float, float] | None
+    """Offset of the joint's End Site, if it has one (cm)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Bvh:
+    joints: tuple[BvhJoint, ...]
+    frame_time: float
+    motion: NDArray[np.float64]
+    """``(frames, channels)`` as in the file (cm and degrees)."""
+
+    def names(self) -> tuple[str, ...]:
+        return tuple(j.name for j in self.joints)
+
+    def channel_index(self, joint: int) -> int:
+        """Column of the joint's first channel in :attr:`motion`."""
+        return sum(len(j.channels) for j in self.joints[:joint])
+
+    def rotations_deg(self) -> NDArray[np.float64]:
+        """``(frames, joints, 3)`` rotation channels in file order (Y, X, Z degrees)."""
+        out = np.zeros((self.motion.shape[0], len(self.joints), 3))
+        for i, joint in enumerate(self.joints):
+            start = self.channel_index(i)
+            rot = [c for c in joint.channels if c.endswith("rotation")]
+            if rot != ["Yrotation", "Xrotation", "Zrotation"]:
+                raise ValueError(f"joint {joint.name}: expected Y X Z rotations, got {rot}")
+            first = joint.channels.index("Yrotation")
+            out[:, i, :] = self.motion[:, start + first : start + first + 3]
+        return out
+
+    def root_position_cm(self) -> NDArray[np.float64]:
+        """``(frames, 3)`` root position channels (cm)."""
+        root = self.joints[0]
+        cols = [root.channels.index(f"{a}position") for a in "XYZ"]
+        return self.motion[:, cols]
+
+
+def parse_bvh(text: str) -> Bvh:
+    """Parse BVH text; ``ValueError`` on anything malformed."""
+    tokens = text.split()
+    pos = 0
+
+    def take() -> str:
+        nonlocal pos
+        if pos >= len(tokens):
+            raise ValueError("BVH ends early")
+        pos += 1
+        return tokens[pos - 1]
+
+    def expect(word: str) -> None:
+        got = take()
+        if got != word:
+            raise ValueError(f"BVH: expected {word!r}, got {got!r}")
+
+    def triple() -> tuple[float, float, float]:
+        return (float(take()), float(take()), float(take()))
+
+    expect("HIERARCHY")
+    joints: list[dict[str, object]] = []
+    stack: list[int] = []
+    word = take()
+    if word != "ROOT":
+        raise ValueError("BVH: expected ROOT")
+    while True:
+        name = take()
+        expect("{")
+        expect("OFFSET")
+        offset = triple()
+        expect("CHANNELS")
+        n = int(take())
+        channels = tuple(take() for _ in range(n))
+        joints.append(
+            {
+                "name": name,
+                "parent": stack[-1] if stack else -1,
+                "offset": offset,
+                "channels": channels,
+                "end_site": None,
+            }
+        )
+        stack.append(len(joints) - 1)
+        while True:
+            word = take()
+            if word == "JOINT":
+                break
+            if word == "End":
+                expect("Site")
+                expect("{")
+                expect("OFFSET")
+                joints[stack[-1]]["end_site"] = triple()
+                expect("}")
+            elif word == "}":
+                stack.pop()
+                if not stack:
+                    break
+            else:
+                raise ValueError(f"BVH: unexpected {word!r} in the hierarchy")
+        if not stack:
+            break
+    expect("MOTION")
+    expect("Frames:")
+    frames = int(take())
+    expect("Frame")
+    expect("Time:")
+    frame_time = float(take())
+    n_channels = sum(len(j["channels"]) for j in joints)  # type: ignore[misc, arg-type]
+    values = np.array(tokens[pos:], dtype=np.float64)
+    if values.size != frames * n_channels:
+        raise ValueError(f"BVH: {values.size} motion values, expected {frames} x {n_channels}")
+    return Bvh(
+        joints=tuple(
+            BvhJoint(
+                name=str(j["name"]),
+                parent=int(j["parent"]),  # type: ignore[call-overload]
+                offset=j["offset"],  # type: ignore[arg-type]
+                channels=j["channels"],  # type: ignore[arg-type]
+                end_site=j["end_site"],  # type: ignore[arg-type]
+            )
+            for j in joints
+        ),
+        frame_time=frame_time,
+        motion=values.reshape(frames, n_channels),
+    )
+
+
+@lru_cache(maxsize=1)
+def load_recording() -> Bvh:
+    """The packaged Axis Neuron recording, parsed once."""
+    text = resources.files("relay").joinpath("data", RECORDING).read_text(encoding="ascii")
+    return parse_bvh(text)

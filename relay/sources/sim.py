@@ -1,0 +1,267 @@
+"""``sim://``: the simulated performer as a source (subscriber-api.md section 5).
+
+``sim://?bones=59&rate=120&motion=walk&avatars=1`` plus ``seed=0``, ``heading=0``
+(degrees from north towards east), ``noise=0`` (sensor noise scale, 1 = typical),
+``format=binary|text`` (the raw form it publishes), ``tokens=88ff|ddff``,
+``contacts=after-body|end`` and the export settings ``orientation=``, ``acceleration=``,
+``gyro=``, ``gravity=`` (coordinates.md section 1). Anything else, or a bad value, raises
+``ValueError`` naming the option.
+
+Frames are paced by absolute time: tick ``k`` is due at ``start + k / rate`` on the
+event loop's monotonic clock, so the rate does not drift; a tick that is late is sent at
+once, and after a stall of more than :data:`MAX_LAG` the missed ticks are skipped (and
+counted) rather than sent in a burst. Each tick publishes one frame per avatar
+(``Avatar00``, ``Avatar01``, ... with their own seeds and places on the walking circle),
+interleaved, all with frame index ``k``. Frames are computed a block at a time and reused
+lap after lap (see :class:`relay.motion.Performer`), so the steady-state cost is a few
+microseconds per frame. The source never ends by itself.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from collections.abc import Callable
+from urllib.parse import parse_qsl, urlsplit
+
+from relay.coords import Export
+from relay.model import ContactPlacement, Frame, Tokens
+from relay.motion import MOTIONS, Performer
+from relay.protocol.binary import encode_frame
+from relay.skeleton import SkeletonVariant
+from relay.sources.base import IngestSink, Source, Wire
+
+DEFAULT_URL = "sim://?bones=59&rate=120&motion=walk&avatars=1"
+MAX_LAG = 0.25
+"""Seconds behind schedule after which missed ticks are skipped."""
+MAX_RATE = 1000.0
+MAX_AVATARS = 64
+OPTIONS = (
+    "bones",
+    "rate",
+    "motion",
+    "avatars",
+    "seed",
+    "heading",
+    "noise",
+    "format",
+    "tokens",
+    "contacts",
+    "orientation",
+    "acceleration",
+    "gyro",
+    "gravity",
+)
+TOKENS = {"88ff": Tokens.CALC, "ddff": Tokens.GUIDE}
+AVATAR_SPACING = 1.5
+"""Idle avatars stand in a row this far apart (m, towards the east)."""
+
+
+def _choice(key: str, value: str, allowed: tuple[str, ...]) -> str:
+    if value not in allowed:
+        raise ValueError(f"{key}={value!r}: allowed values are {', '.join(allowed)}")
+    return value
+
+
+def _number(key: str, value: str, low: float, high: float, *, low_open: bool) -> float:
+    try:
+        x = float(value)
+    except ValueError:
+        x = math.nan
+    ok = math.isfinite(x) and (x > low if low_open else x >= low) and x <= high
+    if not ok:
+        bound = f"{'>' if low_open else '>='} {low:g} and <= {high:g}"
+        raise ValueError(f"{key}={value!r}: must be a number {bound}")
+    return x
+
+
+def _integer(key: str, value: str, low: int, high: int) -> int:
+    try:
+        x = int(value)
+    except ValueError:
+        x = low - 1
+    if not low <= x <= high:
+        raise ValueError(f"{key}={value!r}: must be an integer from {low} to {high}")
+    return x
+
+
+def make_encoder(wire: Wire) -> Callable[[Frame], bytes]:
+    """The encoder for a wire form (the text codec is imported only when used)."""
+    if wire == "binary":
+        return encode_frame
+    import importlib
+
+    # the text codec is written alongside; imported by name until it lands
+    encode: Callable[[Frame], bytes] = importlib.import_module("relay.protocol.text").encode_text
+    return encode
+
+
+class SimSource(Source):
+    """The built-in simulated performer (``relay serve`` with no configuration)."""
+
+    kind = "sim"
+
+    def __init__(
+        self,
+        url: str = DEFAULT_URL,
+        *,
+        export: Export | None = None,
+        skeleton: SkeletonVariant = "axis-neuron",
+    ) -> None:
+        parts = urlsplit(url)
+        if parts.scheme != "sim":
+            raise ValueError(f"{url!r}: a sim source URL starts with sim://")
+        if (parts.netloc or parts.path not in ("", "/")) or parts.fragment:
+            raise ValueError(f"{url!r}: write options as sim://?bones=59&rate=120")
+        values: dict[str, str] = {}
+        for key, value in parse_qsl(parts.query, keep_blank_values=True):
+            if key not in OPTIONS:
+                raise ValueError(
+                    f"{key}={value!r}: unknown option for a sim source; "
+                    f"allowed options are {', '.join(OPTIONS)}"
+                )
+            if key in values:
+                raise ValueError(f"{key}={value!r}: given twice in {url!r}; give it once")
+            values[key] = value
+        if skeleton != "axis-neuron":
+            raise ValueError(
+                f"skeleton={skeleton!r}: the simulated performer has the axis-neuron skeleton"
+            )
+        get = values.get
+        self.bones = int(_choice("bones", get("bones", "59"), ("21", "59")))
+        self.rate = _number("rate", get("rate", "120"), 0.0, MAX_RATE, low_open=True)
+        self.motion = _choice("motion", get("motion", "walk"), MOTIONS)
+        self.avatars = _integer("avatars", get("avatars", "1"), 1, MAX_AVATARS)
+        self.seed = _integer("seed", get("seed", "0"), 0, 2**63 - 1)
+        self.heading = _number("heading", get("heading", "0"), -360.0, 360.0, low_open=False)
+        self.noise = _number("noise", get("noise", "0"), 0.0, 100.0, low_open=False)
+        self.wire: Wire = (
+            "text"
+            if _choice("format", get("format", "binary"), ("binary", "text")) == "text"
+            else "binary"
+        )
+        self.tokens = TOKENS[_choice("tokens", get("tokens", "88ff"), tuple(TOKENS))]
+        self.contacts: ContactPlacement = (
+            "end"
+            if _choice("contacts", get("contacts", "after-body"), ("after-body", "end")) == "end"
+            else "after-body"
+        )
+        base = export or Export()
+        export = Export(
+            orientation=_choice(  # type: ignore[arg-type]
+                "orientation",
+                get("orientation", base.orientation),
+                ("sensor-global", "bone-global", "bone-local", "bvh-global", "bvh-local"),
+            ),
+            acceleration=_choice(  # type: ignore[arg-type]
+                "acceleration", get("acceleration", base.acceleration), ("sensor", "global")
+            ),
+            gyro=_choice("gyro", get("gyro", base.gyro), ("sensor", "global")),  # type: ignore[arg-type]
+            gravity=_choice("gravity", get("gravity", base.gravity), ("up", "down")),  # type: ignore[arg-type]
+        )
+        super().__init__(url, export=export, skeleton=skeleton)
+        self.performers = make_performers(
+            bones=self.bones,
+            motion=self.motion,
+            avatars=self.avatars,
+            seed=self.seed,
+            heading=self.heading,
+            noise=self.noise,
+            rate=self.rate,
+            export=self.export,
+            tokens=self.tokens,
+            contacts=self.contacts,
+        )
+        self._encode = make_encoder(self.wire) if self.wire == "binary" else None
+        self._ticks = 0
+        self._frames = 0
+        self._late = 0
+        self._skipped = 0
+        self._compute = 0.0
+
+    @classmethod
+    def from_url(cls, url: str) -> SimSource:
+        return cls(url)
+
+    async def run(self, sink: IngestSink) -> None:
+        encode = self._encode or make_encoder(self.wire)
+        loop = asyncio.get_running_loop()
+        start = loop.time()
+        k = 0
+        while True:
+            due = start + k / self.rate
+            delay = due - loop.time()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            else:
+                if -delay > MAX_LAG:
+                    skip = int(-delay * self.rate)
+                    self._skipped += skip
+                    k += skip
+                    continue
+                self._late += 1
+                await asyncio.sleep(0)
+            began = time.perf_counter()
+            for performer in self.performers:
+                frame = performer.frame(k)
+                raw = encode(frame)
+                sink.publish(frame, raw, time.time(), self.wire)
+                self._frames += 1
+            self._compute += time.perf_counter() - began
+            self._ticks += 1
+            k += 1
+
+    def statistics(self) -> dict[str, object]:
+        return {
+            **super().statistics(),
+            "rate": self.rate,
+            "avatars": self.avatars,
+            "bones": self.bones,
+            "motion": self.motion,
+            "ticks": self._ticks,
+            "frames": self._frames,
+            "late_ticks": self._late,
+            "skipped_ticks": self._skipped,
+            "compute_us_per_frame": (
+                round(self._compute / self._frames * 1e6, 1) if self._frames else None
+            ),
+        }
+
+
+def make_performers(
+    *,
+    bones: int,
+    motion: str,
+    avatars: int,
+    seed: int,
+    heading: float,
+    noise: float,
+    rate: float,
+    export: Export,
+    tokens: Tokens,
+    contacts: ContactPlacement,
+) -> list[Performer]:
+    """One performer per avatar: own name, seed and phase (spread round the walking
+    circle; idle avatars stand in a row)."""
+    out = []
+    for i in range(avatars):
+        east = AVATAR_SPACING * i if motion == "idle" else 0.0
+        out.append(
+            Performer(
+                bones=bones,
+                motion="walk" if motion == "walk" else "idle",
+                seed=seed + i,
+                heading_deg=heading,
+                phase=i / avatars,
+                export=export,
+                avatar=i,
+                name=f"Avatar{i:02d}",
+                rate=rate,
+                noise=noise,
+                offset=(0.0, east, 0.0),
+                tokens=tokens,
+                contacts=contacts,
+            )
+        )
+    return out
