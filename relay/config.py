@@ -21,6 +21,7 @@ import tomllib
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Annotated, Any, Literal, get_args, get_origin
+from urllib.parse import parse_qsl, urlencode, urlsplit
 
 import msgspec
 
@@ -249,6 +250,43 @@ def load_settings(path: str | Path | None) -> Settings:
     return parse_toml(text, name=str(p))
 
 
+_SOURCE_DEFAULTS = {"format": "auto", "skeleton": "axis-neuron"}
+_EXPORT_DEFAULTS = {"orientation": "sensor-global", "acceleration": "sensor", "gyro": "sensor"}
+
+
+def source_url(source: SourceSettings) -> str:
+    """The source URL with the table's ``format``, ``skeleton`` and ``export`` settings
+    added as URL options (where they differ from the defaults); an option already in
+    the URL stays, and one that contradicts the table is an error."""
+    parts = urlsplit(source.url)
+    given = dict(parse_qsl(parts.query, keep_blank_values=True))
+    added: list[tuple[str, str]] = []
+    wanted: dict[str, tuple[str, str]] = {
+        "format": (source.format, "$.source.format"),
+        "skeleton": (source.skeleton, "$.source.skeleton"),
+        "orientation": (source.export.orientation, "$.source.export.orientation"),
+        "acceleration": (source.export.acceleration, "$.source.export.acceleration"),
+        "gyro": (source.export.gyro, "$.source.export.gyro"),
+        "gravity": (source.export.gravity, "$.source.export.gravity"),
+    }
+    defaults = {**_SOURCE_DEFAULTS, **_EXPORT_DEFAULTS, "gravity": "up"}
+    for key, (value, path) in wanted.items():
+        if value == defaults[key]:
+            continue
+        if key in given:
+            if given[key] != value:
+                raise ConfigError(
+                    f"{path}: {value!r} contradicts {key}={given[key]!r} in $.source.url"
+                )
+            continue
+        added.append((key, value))
+    if not added:
+        return source.url
+    base, sep, fragment = source.url.partition("#")
+    joiner = "&" if parts.query else ("" if base.endswith("?") else "?")
+    return base + joiner + urlencode(added) + sep + fragment
+
+
 def parse_tcp_flag(value: str) -> TCPListenerSettings:
     """``--tcp HOST:PORT[?OPTIONS]``: with options a fixed profile, without negotiated."""
     listen, sep, profile = value.partition("?")
@@ -361,6 +399,22 @@ def to_toml(settings: Settings) -> str:
     return "\n".join(out).rstrip() + "\n"
 
 
+def check_source(settings: Settings) -> None:
+    """Build (without starting) the configured source, as start-up does: a bad source
+    URL option fails here, by path."""
+    url = source_url(settings.source)
+    try:
+        from relay.sources.factory import source_from_url
+    except ImportError:  # pragma: no cover - the sources package is always shipped
+        return
+    try:
+        source_from_url(url)
+    except ImportError:
+        return  # a source kind whose module is missing fails at start-up instead
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(f"$.source.url: {exc}") from None
+
+
 # --- relay check-config ---------------------------------------------------------------
 
 
@@ -382,6 +436,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         settings = load_settings(args.file)
+        check_source(settings)
         summary = security.validate(settings)
     except ConfigError as exc:
         where = "" if str(exc).startswith(str(args.file)) else f"{args.file}: "

@@ -16,6 +16,7 @@ from relay.config import (
     load_settings,
     parse_hostport,
     parse_toml,
+    source_url,
     to_toml,
 )
 
@@ -217,6 +218,27 @@ def test_bad_flags_fail_like_bad_files(kwargs: dict[str, object], message: str) 
     assert message in str(info.value)
 
 
+def test_source_table_settings_become_url_options() -> None:
+    s = parse_toml(
+        """
+        [source]
+        url = "tcp://127.0.0.1:7003?timeout=3"
+        format = "binary"
+        skeleton = "axis-studio"
+        [source.export]
+        orientation = "bone-local"
+        gravity = "down"
+        """
+    )
+    assert source_url(s.source) == (
+        "tcp://127.0.0.1:7003?timeout=3&format=binary&skeleton=axis-studio"
+        "&orientation=bone-local&gravity=down"
+    )
+    assert source_url(Settings().source) == Settings().source.url  # defaults add nothing
+    same = parse_toml("[source]\nurl = 'udp://127.0.0.1:7004?format=text'\nformat = 'text'")
+    assert source_url(same.source) == "udp://127.0.0.1:7004?format=text"
+
+
 def test_printed_settings_redact_tokens() -> None:
     s = parse_toml("[security]\ntokens = ['s3cret-token']")
     text = to_toml(s)
@@ -267,6 +289,11 @@ def test_check_config_json(tmp_path: Path) -> None:
             "$.websocket.tls.cert: cannot read /nonexistent/c.pem",
         ),
         ("not toml at all [", "not valid TOML"),
+        ("[source]\nurl = 'tcp://127.0.0.1:7003?colour=red'\n", "$.source.url: colour='red'"),
+        (
+            "[source]\nurl = 'tcp://127.0.0.1:7003?format=text'\nformat = 'binary'\n",
+            "$.source.format: 'binary' contradicts format='text' in $.source.url",
+        ),
     ],
 )
 def test_check_config_invalid_exits_2_with_the_path(
