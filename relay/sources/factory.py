@@ -1,0 +1,315 @@
+"""``source_from_url``: every ingest source from its URL (subscriber-api.md section 5).
+
+==========================================  =============================================
+URL                                         source
+==========================================  =============================================
+``tcp://HOST:PORT``                         connect to Axis Neuron's Calc port (default
+                                            port 7003), reconnect forever with backoff
+``udp://HOST:PORT``                         bind and receive (one decoder per sender)
+``serial:///dev/ttyUSB0?baud=115200``       a serial device through pyserial
+``socket://H:P``, ``rfc2217://H:P``,        pyserial URLs, also written
+``loop://``                                 ``serial+socket://H:P`` and so on
+``file://PATH``                             replay a ``relay record`` capture or a
+                                            ``.calc`` file (told apart by content)
+``sim://?bones=59&rate=120``                the simulated performer (relay.sources.sim)
+==========================================  =============================================
+
+Options common to every URL (query string): ``format=binary|text|auto`` (auto),
+``skeleton=axis-neuron|axis-studio``, the export settings ``orientation=``,
+``acceleration=``, ``gyro=``, ``gravity=`` (coordinates.md section 1) and
+``contacts=auto|after-body|end`` (calc-stream.md section 3). Per kind:
+
+- tcp: ``timeout=10`` (seconds without a byte before the connection counts as lost),
+  ``connect_timeout=5``, ``backoff=0.1`` and ``backoff_max=5`` (reconnect delays);
+- udp: ``senders=16`` (decoders kept, one per sender address);
+- serial: ``baud=115200``, ``backoff=``, ``backoff_max=``; rfc2217 URLs also pass
+  pyserial's ``ign_set_control``, ``poll_modem`` and ``timeout`` through;
+- file: ``speed=1`` (a factor, or ``max``), ``loop=0|1``, ``rate=120`` (``.calc`` files).
+
+An unknown option or a bad value raises ``ValueError`` naming the option, the value and
+what is allowed.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+from urllib.parse import parse_qsl, unquote, urlsplit
+
+from relay.coords import Export
+from relay.sources.base import Source
+
+DEFAULT_AXIS_NEURON_PORT = 7003
+
+FORMATS = ("binary", "text", "auto")
+SKELETONS = ("axis-neuron", "axis-studio")
+ORIENTATIONS = ("sensor-global", "bone-global", "bone-local", "bvh-global", "bvh-local")
+VECTOR_FRAMES = ("sensor", "global")
+GRAVITY = ("up", "down")
+CONTACTS = ("auto", "after-body", "end")
+
+COMMON_OPTIONS = (
+    "format",
+    "skeleton",
+    "orientation",
+    "acceleration",
+    "gyro",
+    "gravity",
+    "contacts",
+)
+
+PYSERIAL_SCHEMES = ("socket", "rfc2217", "loop", "spy", "hwgrep", "alt", "cp2110")
+"""pyserial URL handlers (``serial.serial_for_url``); the first three are also accepted
+without the ``serial+`` prefix."""
+DIRECT_PYSERIAL = ("socket", "rfc2217", "loop")
+PYSERIAL_PASSTHROUGH: dict[str, tuple[str, ...]] = {
+    "rfc2217": ("ign_set_control", "poll_modem", "timeout"),
+}
+"""pyserial's own URL options handed to it unchanged (the rest would be refused)."""
+
+SCHEMES = ("tcp", "udp", "serial", "file", "sim", *DIRECT_PYSERIAL, "serial+SCHEME")
+
+
+class _Options:
+    """A URL's query options, consumed one by one; whatever is left is unknown."""
+
+    def __init__(self, query: str, url: str) -> None:
+        self.url = url
+        self.values: dict[str, str] = {}
+        for key, value in parse_qsl(query, keep_blank_values=True):
+            if key in self.values:
+                raise ValueError(f"{key}={value!r}: given twice in {url!r}; give it once")
+            self.values[key] = value
+
+    def choice(self, key: str, allowed: tuple[str, ...], default: str) -> str:
+        value = self.values.pop(key, default)
+        if value not in allowed:
+            raise ValueError(f"{key}={value!r}: allowed values are {', '.join(allowed)}")
+        return value
+
+    def number(
+        self, key: str, default: float, *, minimum: float = 0.0, strict: bool = True
+    ) -> float:
+        if key not in self.values:
+            return default
+        raw = self.values.pop(key)
+        bound = f"> {minimum:g}" if strict else f">= {minimum:g}"
+        try:
+            value = float(raw)
+        except ValueError:
+            value = math.nan
+        if not math.isfinite(value) or value < minimum or (strict and value == minimum):
+            raise ValueError(f"{key}={raw!r}: must be a number {bound}")
+        return value
+
+    def integer(self, key: str, default: int, *, minimum: int = 1) -> int:
+        if key not in self.values:
+            return default
+        raw = self.values.pop(key)
+        try:
+            value = int(raw)
+        except ValueError:
+            value = minimum - 1
+        if value < minimum:
+            raise ValueError(f"{key}={raw!r}: must be an integer >= {minimum}")
+        return value
+
+    def flag(self, key: str, default: bool) -> bool:
+        if key not in self.values:
+            return default
+        raw = self.values.pop(key)
+        if raw.lower() in ("1", "true", "yes", "on"):
+            return True
+        if raw.lower() in ("0", "false", "no", "off"):
+            return False
+        raise ValueError(f"{key}={raw!r}: allowed values are 0, 1 (or true, false)")
+
+    def done(self, kind: str, allowed: tuple[str, ...]) -> None:
+        if self.values:
+            key, value = next(iter(self.values.items()))
+            raise ValueError(
+                f"{key}={value!r}: unknown option for a {kind} source; "
+                f"allowed options are {', '.join(allowed)}"
+            )
+
+
+def _common(opts: _Options) -> dict[str, Any]:
+    """format, skeleton, export and contacts: what every source declares."""
+    export = Export(
+        orientation=opts.choice("orientation", ORIENTATIONS, "sensor-global"),  # type: ignore[arg-type]
+        acceleration=opts.choice("acceleration", VECTOR_FRAMES, "sensor"),  # type: ignore[arg-type]
+        gyro=opts.choice("gyro", VECTOR_FRAMES, "sensor"),  # type: ignore[arg-type]
+        gravity=opts.choice("gravity", GRAVITY, "up"),  # type: ignore[arg-type]
+    )
+    return {
+        "format": opts.choice("format", FORMATS, "auto"),
+        "skeleton": opts.choice("skeleton", SKELETONS, "axis-neuron"),
+        "contacts": opts.choice("contacts", CONTACTS, "auto"),
+        "export": export,
+    }
+
+
+def _host_port(
+    url: str, netloc: str, hostname: str | None, port_text: str, *, bind: bool = False
+) -> tuple[str, int]:
+    """Host and port; ``bind``: port 0 (any free port) is allowed."""
+    if not netloc or not hostname:
+        raise ValueError(f"{url!r}: needs a host, as in tcp://127.0.0.1:7003")
+    if port_text == "":
+        return hostname, DEFAULT_AXIS_NEURON_PORT
+    try:
+        port = int(port_text)
+    except ValueError:
+        port = -1
+    lowest = 0 if bind else 1
+    if not lowest <= port < 65536:
+        raise ValueError(f"port={port_text!r}: must be an integer {lowest}-65535 (in {url!r})")
+    return hostname, port
+
+
+def _split_port(netloc: str) -> str:
+    """The text after the host's last colon ("" when there is none)."""
+    hostpart = netloc.rsplit("@", 1)[-1]
+    if hostpart.startswith("["):
+        rest = hostpart.split("]", 1)[1] if "]" in hostpart else ""
+        return rest[1:] if rest.startswith(":") else ""
+    return hostpart.rsplit(":", 1)[1] if ":" in hostpart else ""
+
+
+def source_from_url(url: str) -> Source:
+    """The source a URL names; ``ValueError`` for anything unknown or malformed."""
+    parts = urlsplit(url)
+    scheme = parts.scheme.lower()
+    if scheme == "sim":
+        from relay.sources.sim import SimSource  # the simulation module parses its options
+
+        return SimSource.from_url(url)
+    if parts.fragment:
+        raise ValueError(f"{url!r}: a source URL has no #fragment")
+    opts = _Options(parts.query, url)
+    if scheme in ("tcp", "udp"):
+        if parts.path not in ("", "/"):
+            raise ValueError(f"{url!r}: a {scheme} URL has no path; write {scheme}://HOST:PORT")
+        host, port = _host_port(
+            url, parts.netloc, parts.hostname, _split_port(parts.netloc), bind=scheme == "udp"
+        )
+        common = _common(opts)
+        if scheme == "tcp":
+            from relay.sources.tcp import TcpSource
+
+            backoff = opts.number("backoff", 0.1)
+            tcp = TcpSource(
+                url,
+                host=host,
+                port=port,
+                timeout=opts.number("timeout", 10.0),
+                connect_timeout=opts.number("connect_timeout", 5.0),
+                backoff=backoff,
+                backoff_max=opts.number(
+                    "backoff_max", max(5.0, backoff), minimum=backoff, strict=False
+                ),
+                **common,
+            )
+            opts.done(
+                "tcp", (*COMMON_OPTIONS, "timeout", "connect_timeout", "backoff", "backoff_max")
+            )
+            return tcp
+        from relay.sources.udp import UdpSource
+
+        udp = UdpSource(
+            url,
+            host=host,
+            port=port,
+            max_senders=opts.integer("senders", 16),
+            **common,
+        )
+        opts.done("udp", (*COMMON_OPTIONS, "senders"))
+        return udp
+    if scheme == "serial" or scheme in DIRECT_PYSERIAL or scheme.startswith("serial+"):
+        return _serial(url, parts.scheme, opts)
+    if scheme == "file":
+        from relay.sources.file import FileSource
+
+        path = unquote(parts.path)
+        if parts.netloc and parts.netloc != "localhost":
+            path = unquote(parts.netloc) + path  # file://relative/path
+        if not path:
+            raise ValueError(f"{url!r}: needs a path, as in file:///tmp/take.cap")
+        common = _common(opts)
+        speed_text = opts.values.get("speed", "1")
+        speed: float | None
+        if speed_text == "max":
+            opts.values.pop("speed")
+            speed = None
+        else:
+            try:
+                speed = opts.number("speed", 1.0)
+            except ValueError:
+                raise ValueError(f"speed={speed_text!r}: must be a number > 0 or max") from None
+        file = FileSource(
+            url,
+            path=path,
+            speed=speed,
+            loop=opts.flag("loop", False),
+            rate=opts.number("rate", 120.0) if "rate" in opts.values else None,
+            **common,
+        )
+        opts.done("file", (*COMMON_OPTIONS, "speed", "loop", "rate"))
+        return file
+    raise ValueError(
+        f"scheme={parts.scheme!r} in {url!r}: allowed schemes are {', '.join(SCHEMES)}"
+        f" (SCHEME one of {', '.join(PYSERIAL_SCHEMES)})"
+    )
+
+
+def _serial(url: str, scheme: str, opts: _Options) -> Source:
+    """serial:///dev/ttyUSB0, serial://COM3, socket://H:P, serial+rfc2217://H:P, ..."""
+    from relay.sources.serial import SerialSource
+
+    parts = urlsplit(url)
+    lower = scheme.lower()
+    if lower == "serial":
+        device = unquote(parts.netloc + parts.path)
+        if not device:
+            raise ValueError(f"{url!r}: needs a device, as in serial:///dev/ttyUSB0")
+        port_url = device
+        handler = "serial"
+    else:
+        handler = lower.removeprefix("serial+")
+        if handler not in PYSERIAL_SCHEMES:
+            raise ValueError(
+                f"scheme={scheme!r}: serial+SCHEME needs a pyserial URL scheme: "
+                f"{', '.join(PYSERIAL_SCHEMES)}"
+            )
+        passthrough = [
+            (k, opts.values.pop(k))
+            for k in PYSERIAL_PASSTHROUGH.get(handler, ())
+            if k in opts.values
+        ]
+        if handler in ("socket", "rfc2217"):
+            _host_port(url, parts.netloc, parts.hostname, _split_port(parts.netloc))
+            if not _split_port(parts.netloc):
+                raise ValueError(f"{url!r}: a {handler} URL needs HOST:PORT")
+        query = "&".join(f"{k}={v}" if v else k for k, v in passthrough)
+        port_url = f"{handler}://{parts.netloc}{parts.path}" + (f"?{query}" if query else "")
+    common = _common(opts)
+    backoff = opts.number("backoff", 0.1)
+    source = SerialSource(
+        url,
+        port_url=port_url,
+        baudrate=opts.integer("baud", 115200),
+        backoff=backoff,
+        backoff_max=opts.number("backoff_max", max(5.0, backoff), minimum=backoff, strict=False),
+        **common,
+    )
+    opts.done(
+        f"{handler} serial",
+        (
+            *COMMON_OPTIONS,
+            "baud",
+            "backoff",
+            "backoff_max",
+            *PYSERIAL_PASSTHROUGH.get(handler, ()),
+        ),
+    )
+    return source

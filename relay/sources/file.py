@@ -1,0 +1,226 @@
+"""``file://PATH``: replay a ``relay record`` capture or an Axis Neuron ``.calc`` file.
+
+What the file is comes from its content, not its name: a capture opens with the
+``RELAY-CAPTURE`` magic line (relay/protocol/capture.py); anything else is read as a
+tab-separated ``.calc`` export (calc-stream.md section 5, relay/protocol/calcfile.py).
+
+- A **capture** is replayed chunk by chunk through a fresh decoder, exactly as the source
+  delivered it, so the same frames come out byte for byte; a break record (a reconnect
+  during the recording) starts a fresh decoder, as the live source did.
+- A **.calc** file's rows become frames, published as binary frames (``encode_frame``), or
+  string frames with ``format=text``; one row every ``1 / rate`` seconds (``rate=`` in the
+  URL, else the file's own frame rate when it states one, else 120 Hz).
+
+Timing: at recorded speed by default, ``speed=4`` four times faster, ``speed=max`` as fast
+as the loop allows (yielding every few records). Pacing is by absolute time (record *k* is
+due at ``start + (t_k - t_0) / speed`` on the loop's monotonic clock), so sleeps never add
+up to drift. ``loop=1`` starts over at the end (after one mean record interval), forever;
+otherwise the source ends with ``set_source_state(ENDED)``.
+
+Arrival stamps are the replay's own ``time.time()`` when each chunk is published, not the
+recorded times: subscribers see a live-looking stream, and latency figures stay true.
+
+A capture that ends inside a record, or whose record lengths turn absurd, is replayed up to
+the last sound record, then treated as ended there (logged once, shown in ``detail``). A
+file that cannot be opened raises from ``run()``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import importlib
+import logging
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from relay.coords import Export
+from relay.protocol.capture import (
+    MAGIC,
+    CaptureError,
+    CaptureHeader,
+    CaptureReader,
+    CaptureRecord,
+    is_capture,
+)
+from relay.skeleton import SkeletonVariant
+from relay.sources.base import IngestSink, SourceState, Wire
+from relay.sources.stream import ContactsOption, StreamSource, WireFormat
+
+log = logging.getLogger(__name__)
+
+BLOCK = 256 * 1024
+YIELD_EVERY = 64
+"""At ``speed=max``, let the loop run other tasks after this many records."""
+
+
+class FileSource(StreamSource):
+    """Replays a capture or a ``.calc`` file, paced, optionally looping."""
+
+    kind = "file"
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        path: str,
+        speed: float | None = 1.0,
+        loop: bool = False,
+        rate: float | None = None,
+        format: WireFormat = "auto",
+        contacts: ContactsOption = "auto",
+        export: Export | None = None,
+        skeleton: SkeletonVariant = "axis-neuron",
+    ) -> None:
+        super().__init__(url, format=format, contacts=contacts, export=export, skeleton=skeleton)
+        if speed is not None and not speed > 0:
+            raise ValueError(f"speed={speed!r}: must be > 0 or None (as fast as possible)")
+        if rate is not None and not rate > 0:
+            raise ValueError(f"rate={rate!r}: must be > 0")
+        self.path = Path(path)
+        self.speed = speed
+        self.loop = loop
+        self.rate = rate
+        self.content: str | None = None
+        """``capture`` or ``calc`` once the file has been looked at."""
+        self.meta: dict[str, Any] = {}
+        self.passes = 0
+        self.records = 0
+        self.problem: str | None = None
+
+    async def run(self, sink: IngestSink) -> None:
+        with self.path.open("rb") as f:  # raises if the file cannot be read: misuse
+            prefix = f.read(len(MAGIC) + 1)
+        self.connection = "replaying"
+        if is_capture(prefix):
+            self.content = "capture"
+            await self._replay_capture(sink)
+        else:
+            self.content = "calc"
+            await self._replay_calc(sink)
+        self.connection = "ended"
+        detail = f"end of {self.path.name} after {self.passes} pass(es)"
+        if self.problem:
+            detail += f"; {self.problem}"
+        self.detail = detail
+        log.info("file source %s: %s", self.url, detail)
+        sink.set_source_state(SourceState.ENDED, detail)
+
+    # -- pacing -------------------------------------------------------------------------
+
+    async def _pace(self, start: float, at: float, count: int) -> None:
+        """Wait until ``at`` seconds of recorded time after ``start`` (loop clock)."""
+        if self.speed is None:
+            if count % YIELD_EVERY == 0:
+                await asyncio.sleep(0)
+            return
+        loop = asyncio.get_running_loop()
+        delay = start + at / self.speed - loop.time()
+        if delay > 0:
+            await asyncio.sleep(delay)
+
+    # -- captures -----------------------------------------------------------------------
+
+    def _capture_records(self) -> Iterator[CaptureRecord]:
+        """The sound records of the capture, in order; stops at the first bad byte."""
+        reader = CaptureReader()
+        error: CaptureError | None = None
+        with self.path.open("rb") as f:
+            while error is None:
+                block = f.read(BLOCK)
+                try:
+                    if block:
+                        reader.receive_data(block)
+                    else:
+                        reader.receive_eof()
+                except CaptureError as exc:
+                    error = exc
+                for ev in reader.events_received():
+                    if isinstance(ev, CaptureHeader):
+                        self.meta = ev.meta
+                    else:
+                        yield ev
+                if not block:
+                    break
+        if error is not None and self.problem is None:
+            self.problem = f"capture unreadable from byte {error.offset}: {error}"
+            log.warning("file source %s: %s", self.url, self.problem)
+
+    async def _replay_capture(self, sink: IngestSink) -> None:
+        loop = asyncio.get_running_loop()
+        start = loop.time()
+        offset = 0.0  # recorded time at which this pass starts
+        while True:
+            feeder = self.new_feeder(sink)
+            first: float | None = None
+            rel = 0.0
+            n = 0
+            for rec in self._capture_records():
+                if first is None:
+                    first = rec.t
+                rel = max(rel, rec.t - first)  # the wall clock may have stepped back
+                n += 1
+                await self._pace(start, offset + rel, n)
+                if rec.is_break:
+                    feeder.eof(time.time())
+                    feeder = self.new_feeder(sink)
+                    continue
+                self.records += 1
+                feeder.feed(rec.data, time.time())  # stamped now, at publish
+            feeder.eof(time.time())
+            self.passes += 1
+            if not self.loop or n == 0:
+                return
+            gap = rel / (n - 1) if n > 1 and rel > 0 else 1.0 / (self.rate or 120.0)
+            offset += rel + gap
+
+    # -- .calc files ---------------------------------------------------------------------
+
+    async def _replay_calc(self, sink: IngestSink) -> None:
+        from relay.protocol.binary import encode_frame
+
+        read_calc = importlib.import_module("relay.protocol.calcfile").read_calc
+        calc = read_calc(self.path.read_text(encoding="utf-8", errors="replace"))
+        frames = list(calc.frames)
+        file_rate = getattr(calc, "rate", None)
+        rate = self.rate or (float(file_rate) if file_rate else 120.0)
+        self.meta = {"rate": rate, "frames": len(frames)}
+        wire: Wire = "text" if self.format == "text" else "binary"
+        if wire == "text":
+            encode_text = importlib.import_module("relay.protocol.text").encode_text
+            raws = [encode_text(f) for f in frames]
+        else:
+            raws = [encode_frame(f) for f in frames]
+        loop = asyncio.get_running_loop()
+        start = loop.time()
+        k = 0
+        while True:
+            for frame, raw in zip(frames, raws, strict=True):
+                await self._pace(start, k / rate, k + 1)
+                k += 1
+                self.records += 1
+                t = time.time()
+                self.counters.bytes_in += len(raw)
+                self.counters.frames += 1
+                self.counters.last_arrival = t
+                sink.publish(frame, raw, t, wire)
+            self.passes += 1
+            if not self.loop or not frames:
+                return
+
+    def statistics(self) -> dict[str, object]:
+        stats = super().statistics()
+        stats.update(
+            {
+                "path": str(self.path),
+                "content": self.content,
+                "speed": "max" if self.speed is None else self.speed,
+                "loop": self.loop,
+                "passes": self.passes,
+                "records": self.records,
+                "meta": self.meta,
+                "problem": self.problem,
+            }
+        )
+        return stats

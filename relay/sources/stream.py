@@ -1,0 +1,261 @@
+"""What every byte-stream source shares: options, the decoder, arrival stamps, backoff.
+
+A byte-stream source (tcp, udp, serial, capture replay) reads chunks of bytes, stamps each
+chunk with ``time.time()`` the moment it was read (before any decoding), and hands it to a
+:class:`StreamFeeder`, which runs it through a sans-I/O decoder and passes the events to
+the sink synchronously:
+
+- ``FrameReceived`` -> ``sink.publish(frame, raw, t, wire)``, ``t`` the chunk's arrival
+  stamp, ``wire`` the form of ``raw`` (``"binary"`` or ``"text"``);
+- ``BytesDiscarded`` -> ``sink.bytes_discarded(count, reason)``;
+- ``HeaderReceived`` (a string stream's channel header) is counted, nothing else.
+
+One feeder is one byte stream: a new TCP connection, a new serial session or a new UDP
+sender gets a fresh one, so a stream always starts clean (calc-stream.md section 2,
+re-synchronising).
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import random
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Literal, Protocol
+
+from relay.coords import Export
+from relay.model import ContactPlacement
+from relay.protocol.events import BytesDiscarded, Event, FrameReceived, HeaderReceived
+from relay.skeleton import SkeletonVariant
+from relay.sources.base import IngestSink, Source, Wire
+
+log = logging.getLogger(__name__)
+
+WireFormat = Literal["binary", "text", "auto"]
+ContactsOption = Literal["auto"] | ContactPlacement
+
+ChunkListener = Callable[[bytes, float], None]
+"""Called with every chunk as read and its arrival stamp, before decoding; ``b""`` marks
+the start of a new byte stream (a reconnect): ``relay record`` writes it as a break."""
+
+
+class Decoder(Protocol):
+    """The sans-I/O decoder interface of ``relay.protocol`` (docs/internals.md)."""
+
+    def receive_data(self, data: bytes) -> None: ...
+
+    def receive_eof(self) -> None: ...
+
+    def events_received(self) -> list[Event]: ...
+
+    def stats(self) -> Any: ...
+
+
+def make_decoder(fmt: WireFormat, contacts: ContactsOption) -> Decoder:
+    """A fresh decoder for one byte stream (imported lazily: the codec module owns it)."""
+    module, name = {
+        "binary": ("relay.protocol.binary", "BinaryDecoder"),
+        "text": ("relay.protocol.text", "TextDecoder"),
+        "auto": ("relay.protocol.auto", "AutoDecoder"),
+    }[fmt]
+    cls = getattr(importlib.import_module(module), name)
+    decoder: Decoder = cls(contacts=contacts)
+    return decoder
+
+
+def wire_of(raw: bytes) -> Wire:
+    """The wire form of a decoded frame's bytes: binary frames open with ``FF 88`` or
+    ``FF DD`` (calc-stream.md section 2), a string frame never with ``0xFF``."""
+    return "binary" if raw[:1] == b"\xff" else "text"
+
+
+@dataclass
+class StreamCounters:
+    """What a source counts, across all its streams (``statistics()``)."""
+
+    bytes_in: int = 0
+    chunks: int = 0
+    frames: int = 0
+    headers: int = 0
+    discarded_runs: int = 0
+    discarded_bytes: int = 0
+    discarded_by_reason: dict[str, int] = field(default_factory=dict)
+    last_arrival: float | None = None
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "bytes_in": self.bytes_in,
+            "chunks": self.chunks,
+            "frames": self.frames,
+            "headers": self.headers,
+            "discarded_runs": self.discarded_runs,
+            "discarded_bytes": self.discarded_bytes,
+            "discarded_by_reason": dict(self.discarded_by_reason),
+            "last_arrival": self.last_arrival,
+        }
+
+
+class StreamFeeder:
+    """One byte stream: chunks in (with arrival stamps), sink calls out. Synchronous."""
+
+    def __init__(
+        self,
+        sink: IngestSink,
+        decoder: Decoder,
+        counters: StreamCounters,
+        listener: ChunkListener | None = None,
+    ) -> None:
+        self.sink = sink
+        self.decoder = decoder
+        self.counters = counters
+        self.listener = listener
+        self.frames = 0
+        """Frames this stream delivered (a connection that delivered frames resets the
+        backoff)."""
+
+    def feed(self, data: bytes, t: float) -> None:
+        """A chunk as read, ``t`` its arrival stamp (``time.time()`` right after the read)."""
+        c = self.counters
+        c.bytes_in += len(data)
+        c.chunks += 1
+        c.last_arrival = t
+        if self.listener is not None:
+            self.listener(data, t)
+        self.decoder.receive_data(data)
+        self._drain(t)
+
+    def eof(self, t: float) -> None:
+        """The stream ended (a partial frame left in the decoder is reported discarded)."""
+        self.decoder.receive_eof()
+        self._drain(t)
+
+    def _drain(self, t: float) -> None:
+        c = self.counters
+        sink = self.sink
+        for ev in self.decoder.events_received():
+            if isinstance(ev, FrameReceived):
+                c.frames += 1
+                self.frames += 1
+                sink.publish(ev.frame, ev.raw, t, wire_of(ev.raw))
+            elif isinstance(ev, BytesDiscarded):
+                c.discarded_runs += 1
+                c.discarded_bytes += ev.count
+                c.discarded_by_reason[ev.reason] = c.discarded_by_reason.get(ev.reason, 0) + 1
+                sink.bytes_discarded(ev.count, ev.reason)
+            elif isinstance(ev, HeaderReceived):
+                c.headers += 1
+
+
+class Backoff:
+    """Jittered, capped exponential backoff: ``initial`` doubling (``factor``) up to
+    ``maximum``, each delay scaled by a uniform factor in ``[1 - jitter, 1 + jitter]``."""
+
+    def __init__(
+        self,
+        initial: float = 0.1,
+        maximum: float = 5.0,
+        *,
+        factor: float = 2.0,
+        jitter: float = 0.2,
+        rng: random.Random | None = None,
+    ) -> None:
+        if not 0 < initial <= maximum:
+            raise ValueError(f"backoff: need 0 < initial ({initial}) <= maximum ({maximum})")
+        if factor < 1 or not 0 <= jitter < 1:
+            raise ValueError(
+                f"backoff: need factor >= 1 and 0 <= jitter < 1, got {factor}, {jitter}"
+            )
+        self.initial = initial
+        self.maximum = maximum
+        self.factor = factor
+        self.jitter = jitter
+        self._rng = rng or random.Random()
+        self._next = initial
+        self.attempt = 0
+        """Delays handed out since the last reset."""
+
+    def next_delay(self) -> float:
+        """The delay before the next attempt; the one after is ``factor`` times longer."""
+        base = self._next
+        self._next = min(self.maximum, self._next * self.factor)
+        self.attempt += 1
+        return base * self._rng.uniform(1.0 - self.jitter, 1.0 + self.jitter)
+
+    def reset(self) -> None:
+        """After a connection that delivered frames: start again from ``initial``."""
+        self._next = self.initial
+        self.attempt = 0
+
+
+class StreamSource(Source):
+    """A source that reads bytes and decodes them: declares its wire format, contact
+    placement, skeleton and export (what nothing in a frame says, calc-stream.md 6)."""
+
+    kind = "stream"
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        format: WireFormat = "auto",
+        contacts: ContactsOption = "auto",
+        export: Export | None = None,
+        skeleton: SkeletonVariant = "axis-neuron",
+    ) -> None:
+        super().__init__(url, export=export, skeleton=skeleton)
+        self.format: WireFormat = format
+        self.contacts: ContactsOption = contacts
+        self.counters = StreamCounters()
+        self.chunk_listener: ChunkListener | None = None
+        """Set by ``relay record`` to see every chunk before it is decoded."""
+        self.connection = "idle"
+        """This source's own view: idle, connecting, connected, reconnecting, listening,
+        replaying, ended."""
+        self.detail = ""
+        self.reconnects = 0
+        self.streams = 0
+        self._decoder: Decoder | None = None
+
+    def new_feeder(self, sink: IngestSink) -> StreamFeeder:
+        """A fresh decoder for a new byte stream (each connection starts clean)."""
+        decoder = make_decoder(self.format, self.contacts)
+        self._decoder = decoder
+        self.streams += 1
+        if self.chunk_listener is not None and self.streams > 1:
+            self.chunk_listener(b"", time.time())
+        return StreamFeeder(sink, decoder, self.counters, self.chunk_listener)
+
+    def decoder_stats(self) -> object:
+        """The current stream's decoder counters (None before the first stream)."""
+        if self._decoder is None:
+            return None
+        stats = self._decoder.stats()
+        if hasattr(stats, "_asdict"):
+            return dict(stats._asdict())
+        if hasattr(stats, "__dataclass_fields__"):
+            return {k: getattr(stats, k) for k in stats.__dataclass_fields__}
+        return stats
+
+    def statistics(self) -> dict[str, object]:
+        e = self.export
+        return {
+            "kind": self.kind,
+            "url": self.url,
+            "connection": self.connection,
+            "detail": self.detail,
+            "format": self.format,
+            "contacts": self.contacts,
+            "skeleton": self.skeleton,
+            "export": {
+                "orientation": e.orientation,
+                "acceleration": e.acceleration,
+                "gyro": e.gyro,
+                "gravity": e.gravity,
+            },
+            "reconnects": self.reconnects,
+            "streams": self.streams,
+            **self.counters.as_dict(),
+            "decoder": self.decoder_stats(),
+        }

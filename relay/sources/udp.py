@@ -1,0 +1,148 @@
+"""``udp://HOST:PORT``: bind and receive the datagrams Axis Neuron sends.
+
+A frame can be split across datagrams (Axis Neuron on macOS sends 1024 bytes, then the
+rest: calc-stream.md section 1), so datagrams are not frames: each sender's datagrams are
+one byte stream, re-framed by its own decoder exactly like TCP. Senders are told apart by
+address; at most ``max_senders`` decoders are kept and the one heard from least recently
+is dropped (and counted) to make room. A datagram of garbage costs only its own bytes: the
+decoder re-synchronises at the next valid header.
+
+Binding is retried with backoff (the port may still be held by a previous process), and
+``RECONNECTING`` is reported while it fails.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections import OrderedDict
+
+from relay.coords import Export
+from relay.skeleton import SkeletonVariant
+from relay.sources.base import IngestSink, SourceState
+from relay.sources.stream import (
+    Backoff,
+    ContactsOption,
+    StreamFeeder,
+    StreamSource,
+    WireFormat,
+)
+
+log = logging.getLogger(__name__)
+
+Address = tuple[object, ...]
+
+
+class _Receiver(asyncio.DatagramProtocol):
+    def __init__(self, source: UdpSource, sink: IngestSink) -> None:
+        self.source = source
+        self.sink = sink
+        self.feeders: OrderedDict[Address, StreamFeeder] = OrderedDict()
+        self.failed: asyncio.Future[BaseException] = asyncio.get_running_loop().create_future()
+
+    def datagram_received(self, data: bytes, addr: Address) -> None:
+        t = time.time()  # the arrival stamp, before decoding
+        src = self.source
+        src.datagrams += 1
+        feeder = self.feeders.get(addr)
+        if feeder is None:
+            if len(self.feeders) >= src.max_senders:
+                old, _ = self.feeders.popitem(last=False)
+                src.senders_evicted += 1
+                log.warning("udp source %s: too many senders, forgetting %s", src.url, old)
+            feeder = self.feeders[addr] = src.new_feeder(self.sink)
+            src.senders_seen += 1
+            log.info("udp source %s: datagrams from %s", src.url, addr)
+        else:
+            self.feeders.move_to_end(addr)
+        try:
+            feeder.feed(data, t)
+        except Exception as exc:  # a bug in the sink or decoder: surface it from run()
+            if not self.failed.done():
+                self.failed.set_result(exc)
+
+    def error_received(self, exc: Exception) -> None:
+        self.source.receive_errors += 1
+        log.debug("udp source %s: %s", self.source.url, exc)
+
+
+class UdpSource(StreamSource):
+    """Binds ``host:port`` and decodes every sender's datagrams as its own byte stream."""
+
+    kind = "udp"
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        host: str,
+        port: int,
+        max_senders: int = 16,
+        backoff: float = 0.1,
+        backoff_max: float = 5.0,
+        format: WireFormat = "auto",
+        contacts: ContactsOption = "auto",
+        export: Export | None = None,
+        skeleton: SkeletonVariant = "axis-neuron",
+    ) -> None:
+        super().__init__(url, format=format, contacts=contacts, export=export, skeleton=skeleton)
+        self.host = host
+        self.port = port
+        self.max_senders = max_senders
+        self.backoff = Backoff(backoff, backoff_max)
+        self.datagrams = 0
+        self.senders_seen = 0
+        self.senders_evicted = 0
+        self.receive_errors = 0
+        self.bound: tuple[str, int] | None = None
+        self._receiver: _Receiver | None = None
+
+    async def run(self, sink: IngestSink) -> None:
+        loop = asyncio.get_running_loop()
+        reported = False
+        while True:
+            receiver = _Receiver(self, sink)
+            try:
+                transport, _ = await loop.create_datagram_endpoint(
+                    lambda r=receiver: r,  # type: ignore[misc]
+                    local_addr=(self.host, self.port),
+                )
+            except OSError as exc:
+                reason = f"cannot bind {self.host}:{self.port}: {exc}"
+                self.detail = reason
+                self.connection = "reconnecting"
+                if not reported:
+                    reported = True
+                    log.warning("udp source %s: %s; retrying", self.url, reason)
+                    sink.set_source_state(SourceState.RECONNECTING, reason)
+                await asyncio.sleep(self.backoff.next_delay())
+                continue
+            break
+        self._receiver = receiver
+        sockname = transport.get_extra_info("sockname")
+        self.bound = (str(sockname[0]), int(sockname[1]))
+        self.connection = "listening"
+        self.detail = f"listening on {self.bound[0]}:{self.bound[1]}"
+        log.info("udp source %s: %s", self.url, self.detail)
+        try:
+            raise await receiver.failed
+        finally:
+            transport.close()
+            self.connection = "idle"
+
+    def statistics(self) -> dict[str, object]:
+        stats = super().statistics()
+        stats.update(
+            {
+                "host": self.host,
+                "port": self.port,
+                "bound": list(self.bound) if self.bound else None,
+                "datagrams": self.datagrams,
+                "senders": len(self._receiver.feeders) if self._receiver else 0,
+                "senders_seen": self.senders_seen,
+                "senders_evicted": self.senders_evicted,
+                "receive_errors": self.receive_errors,
+            }
+        )
+        return stats
