@@ -27,6 +27,7 @@ batch; only a frame that breaks the pattern is re-examined byte by byte.
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import struct
 from collections.abc import Iterable, Mapping
@@ -78,6 +79,34 @@ DEFAULT_MAX_RUN = 1 << 20
 DEFAULT_QUAT_TOLERANCE = 0.02
 
 
+_FRAME_FIELDS = (
+    "avatar",
+    "name",
+    "frame_index",
+    "data",
+    "contacts",
+    "version",
+    "tokens",
+    "contact_placement",
+    "name_field",
+    "reserved",
+    "extra",
+)
+
+
+def _slot_setters(cls: type, names: tuple[str, ...]) -> tuple[Any, ...] | None:
+    """The slot setters of a frozen slots dataclass, to build instances three times faster
+    than its ``__init__`` (which goes through ``object.__setattr__`` per field); None if
+    its fields are not exactly ``names`` (then the normal constructor is used)."""
+    if tuple(f.name for f in dataclasses.fields(cls)) != names:
+        return None  # pragma: no cover - guard against a changed model
+    return tuple(getattr(cls, name).__set__ for name in names)
+
+
+_FRAME_SET = _slot_setters(Frame, _FRAME_FIELDS)
+_EVENT_SET = _slot_setters(FrameReceived, ("frame", "raw"))
+
+
 def encode_frame(frame: Frame) -> bytes:
     """The binary frame for ``frame``: the exact inverse of the decoder."""
     data = np.ascontiguousarray(frame.data, dtype="<f4")
@@ -111,27 +140,19 @@ def encode_frame(frame: Frame) -> bytes:
 
 
 class _Layout:
-    """What a DataCount means: bones, where contacts sit, where quaternions are."""
+    """What a DataCount means: bones, extra floats, where the contacts sit."""
 
-    __slots__ = ("contact_at", "count", "data_cols", "extra", "n", "quat_cols")
+    __slots__ = ("contact_at", "count", "extra", "n")
 
     def __init__(self, count: int, n: int) -> None:
         self.count = count
         self.n = n
         self.extra = count - 16 * n - 2
-        # Per placement: float index of contactL in the payload, the payload columns of
-        # the (n, 16) bone data, and the columns of the n quaternions (floats 6-9).
-        self.contact_at: dict[ContactPlacement, int] = {}
-        self.data_cols: dict[ContactPlacement, NDArray[np.intp]] = {}
-        self.quat_cols: dict[ContactPlacement, NDArray[np.intp]] = {}
-        for placement in ("after-body", "end"):
-            pl: ContactPlacement = placement
-            at = 21 * 16 if (n > 21 and pl == "after-body") else n * 16
-            cols = np.arange(16 * n, dtype=np.intp)
-            cols[cols >= at] += 2
-            self.contact_at[pl] = at
-            self.data_cols[pl] = cols
-            self.quat_cols[pl] = cols.reshape(n, 16)[:, 6:10].reshape(-1).copy()
+        # Float index of contactL in the payload per placement (calc-stream.md section 3).
+        self.contact_at: dict[ContactPlacement, int] = {
+            "after-body": 21 * 16 if n > 21 else n * 16,
+            "end": n * 16,
+        }
 
     @property
     def has_placement(self) -> bool:
@@ -354,26 +375,28 @@ class BinaryDecoder:
             # Fast path: a run of frames, each followed by a valid header (or BVH).
             run: list[tuple[int, tuple[Any, ...]]] = []
             p = pos
-            count0 = -1
+            count0 = 0
             if avail - p >= 64:
                 h = unpack(buf, p)
-                while True:
-                    start, count, end = h[0], h[5], h[10]
-                    if classify(start, count, end) != _CALC:
-                        break
-                    if count0 < 0:
-                        count0 = count
-                    elif count != count0:
-                        break
-                    e = p + 64 + 4 * count
-                    if e + 64 > avail:
-                        break
-                    h2 = unpack(buf, e)
-                    if classify(h2[0], h2[5], h2[10]) not in (_CALC, _BVH):
-                        break
-                    run.append((p, h))
-                    p = e
-                    h = h2
+                kind = classify(h[0], h[5], h[10])
+                count0 = h[5]
+                while kind == _CALC and h[5] == count0:
+                    e = p + 64 + 4 * count0
+                    if e + 64 <= avail:
+                        h2 = unpack(buf, e)
+                        kind = classify(h2[0], h2[5], h2[10])
+                        if kind in (_CALC, _BVH):
+                            run.append((p, h))
+                            p = e
+                            h = h2
+                            continue
+                    # No successor header vouches for this frame (the last one buffered,
+                    # or one followed by noise): look for a header inside it (section 2,
+                    # truncated frames) before trusting it.
+                    if e <= avail and self._inner_header(buf, p + 1, e, avail, eof) == -1:
+                        run.append((p, h))
+                        p = e
+                    break
             if run:
                 failed = self._emit_batch(buf, run, layouts[count0])
                 pos = run[failed][0] if failed >= 0 else p
@@ -433,11 +456,26 @@ class BinaryDecoder:
 
     # -- plausibility and frames --------------------------------------------------------
 
-    def _quat_ok(self, pay: FloatArray, cols: NDArray[np.intp], n: int) -> NDArray[np.bool_]:
-        q = pay[:, cols].reshape(len(pay), n, 4)
+    def _quat_ok(self, body: FloatArray) -> NDArray[np.bool_]:
+        """Per frame: are all quaternions (floats 6-9 of each bone) of unit norm?"""
+        q = body[:, :, 6:10]
         sq = np.einsum("ijk,ijk->ij", q, q)
-        ok: NDArray[np.bool_] = (np.abs(sq - np.float32(1.0)) <= self._tol).all(axis=1)
+        np.subtract(sq, np.float32(1.0), out=sq)
+        np.abs(sq, out=sq)
+        ok: NDArray[np.bool_] = sq.max(axis=1) <= self._tol
         return ok
+
+    def _body(self, pay: FloatArray, layout: _Layout, placement: ContactPlacement) -> FloatArray:
+        """The ``(k, n, 16)`` bone data of a batch under a contact placement."""
+        n = layout.n
+        if placement == "end" or not layout.has_placement:
+            return pay[:, : 16 * n].reshape(len(pay), n, 16)
+        # section 3: contacts right after bone 21; copy the bones around them.
+        body = np.empty((len(pay), 16 * n), dtype=np.float32)
+        body[:, : 21 * 16] = pay[:, : 21 * 16]
+        body[:, 21 * 16 :] = pay[:, 21 * 16 + 2 : 16 * n + 2]
+        body.flags.writeable = False
+        return body.reshape(len(pay), n, 16)
 
     def _emit_batch(
         self, buf: bytes, run: list[tuple[int, tuple[Any, ...]]], layout: _Layout
@@ -445,31 +483,25 @@ class BinaryDecoder:
         """Check and emit consecutive frames of one layout: index of the first failure."""
         k = len(run)
         count = layout.count
-        flen = 64 + 4 * count
-        n = layout.n
-        contiguous = k == 1 or run[-1][0] - run[0][0] == (k - 1) * flen
-        if contiguous:
-            block = np.frombuffer(buf, "<f4", k * (16 + count), run[0][0])
-            pay = block.reshape(k, 16 + count)[:, 16:]
-        else:  # pragma: no cover - runs are contiguous by construction
-            raise AssertionError("non-contiguous run")
+        block = np.frombuffer(buf, "<f4", k * (16 + count), run[0][0])
+        pay = block.reshape(k, 16 + count)[:, 16:]
         # section 3 / performance.md: every float finite (a float64 sum is finite iff all
         # terms are: float32 values cannot overflow it) and unit quaternions.
         with np.errstate(invalid="ignore", over="ignore"):
             finite = np.isfinite(np.add.reduce(pay, axis=1, dtype=np.float64))
         placements: list[ContactPlacement]
         if not layout.has_placement or self._placement is not None:
-            if self._placement is not None and layout.has_placement:
-                cols = layout.quat_cols[self._placement]
-            else:
-                cols = layout.quat_cols["end"]
-            ok = finite & self._quat_ok(pay, cols, n)
+            placement: ContactPlacement = self._placement or "after-body"
+            body = self._body(pay, layout, placement)
+            ok = finite & self._quat_ok(body)
             good = k if ok.all() else int(np.argmin(ok))
-            placements = [self._placement or "after-body"] * good
+            placements = [placement] * good
+            bodies = {placement: body}
         else:
             # section 3: detect the placement; only one reading gives unit quaternions.
-            ok_a = finite & self._quat_ok(pay, layout.quat_cols["after-body"], n)
-            ok_e = finite & self._quat_ok(pay, layout.quat_cols["end"], n)
+            bodies = {pl: self._body(pay, layout, pl) for pl in ("after-body", "end")}
+            ok_a = finite & self._quat_ok(bodies["after-body"])
+            ok_e = finite & self._quat_ok(bodies["end"])
             placements = []
             good = k
             for i in range(k):
@@ -489,16 +521,17 @@ class BinaryDecoder:
                 break
         if good == 0:
             return 0
-        self._build(buf, run[:good], layout, pay[:good], placements)
+        self._build(buf, run[:good], layout, pay, placements, bodies)
         return -1 if good == k else good
 
-    def _build(
+    def _build(  # noqa: PLR0917
         self,
         buf: bytes,
         run: list[tuple[int, tuple[Any, ...]]],
         layout: _Layout,
         pay: FloatArray,
         placements: list[ContactPlacement],
+        bodies: dict[ContactPlacement, FloatArray],
     ) -> None:
         if self._pending_count:
             self._flush_pending()
@@ -506,12 +539,16 @@ class BinaryDecoder:
         flen = 64 + 4 * layout.count
         nbody = 16 * n
         extra_at = 64 + 4 * (nbody + 2)
-        events = self._events
+        append = self._events.append
         names = self._names
-        after = None
-        if layout.has_placement and "after-body" in placements:
-            after = pay[:, layout.data_cols["after-body"]].reshape(len(run), n, 16)
-            after.flags.writeable = False
+        tokens = _TOKENS
+        new = object.__new__
+        fast = _FRAME_SET is not None and _EVENT_SET is not None
+        fset: tuple[Any, ...] = _FRAME_SET or (None,) * 11
+        eset: tuple[Any, ...] = _EVENT_SET or (None,) * 2
+        f0, f1, f2, f3, f4, f5, f6, f7, f8, f9, f10 = fset
+        e0, e1 = eset
+        after = bodies.get("after-body") if layout.has_placement else None
         contacts_a = pay[:, layout.contact_at["after-body"] : layout.contact_at["after-body"] + 2]
         contacts_e = pay[:, layout.contact_at["end"] : layout.contact_at["end"] + 2]
         ca: list[list[float]] = contacts_a.tolist() if layout.has_placement else []
@@ -532,18 +569,29 @@ class BinaryDecoder:
                     names.clear()
                 name = nf.split(b"\0", 1)[0].decode("utf-8", "replace")
                 names[nf] = name
-            frame = Frame(
-                h[6],
-                name,
-                h[8],
-                data,
-                (c[0], c[1]),
-                (h[4], h[3], h[2], h[1]),
-                _TOKENS[h[0]],
-                placement,
-                nf,
-                h[9],
-                raw[extra_at:] if layout.extra else b"",
-            )
-            events.append(FrameReceived(frame, raw))
+            version = (h[4], h[3], h[2], h[1])
+            extra = raw[extra_at:] if layout.extra else b""
+            if fast:
+                frame = new(Frame)
+                f0(frame, h[6])
+                f1(frame, name)
+                f2(frame, h[8])
+                f3(frame, data)
+                f4(frame, (c[0], c[1]))
+                f5(frame, version)
+                f6(frame, tokens[h[0]])
+                f7(frame, placement)
+                f8(frame, nf)
+                f9(frame, h[9])
+                f10(frame, extra)
+                ev = new(FrameReceived)
+                e0(ev, frame)
+                e1(ev, raw)
+                append(ev)
+            else:  # pragma: no cover - the model changed: use the constructors
+                frame = Frame(
+                    h[6], name, h[8], data, (c[0], c[1]), version, tokens[h[0]], placement
+                )
+                frame = dataclasses.replace(frame, name_field=nf, reserved=h[9], extra=extra)
+                append(FrameReceived(frame, raw))
         self._frames += len(run)
