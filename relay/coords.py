@@ -535,12 +535,8 @@ class Converter:
         self._w_inv_t = (
             np.ascontiguousarray(w_inv.reshape(96, 6).T, dtype=_F32) if nonlinear else None
         )
-        parents = np.asarray(skeleton.parents, dtype=np.intp)
-        self._n = len(parents)
-        roots = np.flatnonzero(parents < 0)
-        self._roots: int | NDArray[np.intp] = int(roots[0]) if len(roots) == 1 else roots
-        self._parent_self = np.where(parents < 0, np.arange(self._n), parents)
-        self._jumps = _pointer_jumps(parents)
+        self._parents = np.asarray(skeleton.parents, dtype=np.intp)
+        self._topologies: dict[int, _Topology] = {}
         self.is_identity = (
             np.array_equal(m, np.eye(16))
             and self._bias is None
@@ -568,8 +564,8 @@ class Converter:
             return Converted(out)
         qt = np.ascontiguousarray(out[:, 6:10].T)
         if self._to_local or self._to_global:
-            self._check_bones(data)
-            qt = self._local(qt) if self._to_local else self._global(qt)
+            top = self._topology(data.shape[0])
+            qt = _local(top, qt) if self._to_local else _global(top, qt)
         euler = None
         if self._euler is not None:
             euler = np.ascontiguousarray(self._euler.degrees(qt).T, dtype=_F32)
@@ -585,9 +581,9 @@ class Converter:
         if self._xyzw:
             x[:, 6:10] = x[:, _WXYZ]
         if self._to_local or self._to_global:
-            self._check_bones(x)
+            top = self._topology(x.shape[0])
             qt = np.ascontiguousarray(x[:, 6:10].T)
-            x[:, 6:10] = (self._global(qt) if self._to_local else self._local(qt)).T
+            x[:, 6:10] = (_global(top, qt) if self._to_local else _local(top, qt)).T
         if self._bias is not None:
             x -= self._bias
         src: NDArray[np.float32] = x @ self._m_inv
@@ -598,31 +594,53 @@ class Converter:
             src[:, 10:16] += (self._w_inv_t @ v).T
         return src
 
-    def _check_bones(self, data: NDArray[np.float32]) -> None:
-        if data.shape[0] != self._n:
-            raise ValueError(
-                f"payload has {data.shape[0]} bones, the skeleton {self.skeleton.name} {self._n}"
-            )
+    def _topology(self, n: int) -> _Topology:
+        """The parent tables for an ``n``-bone payload: the skeleton's, or its first ``n``
+        bones when they form a skeleton of their own (a 21-bone body in a 59 table)."""
+        top = self._topologies.get(n)
+        if top is None:
+            parents = self._parents[:n]
+            if n > len(self._parents) or np.any(parents >= n) or n == 0:
+                raise ValueError(
+                    f"a payload of {n} bones does not fit the skeleton {self.skeleton.name} "
+                    f"of {len(self._parents)} bones"
+                )
+            top = self._topologies[n] = _Topology(parents)
+        return top
 
-    def _local(self, qt: NDArray[np.float32]) -> NDArray[np.float32]:
-        """``conj(q(parent)) * q(k)`` on ``(4, bones)``; roots keep their global rotation."""
-        p = qt[:, self._parent_self]
-        out: NDArray[np.float32] = _TO_LOCAL_T @ (p[:, None, :] * qt[None, :, :]).reshape(16, -1)
-        out[:, self._roots] = qt[:, self._roots]
-        return out
 
-    def _global(self, qt: NDArray[np.float32]) -> NDArray[np.float32]:
-        """Compose parent-relative rotations from the roots down on ``(4, bones)`` (pointer
-        jumping: after step j every bone holds the product over its 2^j nearest
-        ancestors; column ``bones`` is the identity)."""
-        n = self._n
-        g = np.empty((4, n + 1), dtype=_F32)
-        g[:, :n] = qt
-        g[:, n] = quat.IDENTITY
-        for anc in self._jumps:
-            a = g[:, anc]
-            g[:, :n] = _PRODUCT_T @ (a[:, None, :] * g[None, :, :n]).reshape(16, -1)
-        return g[:, :n]
+class _Topology:
+    """Precomputed parent gathers for local and global rotations."""
+
+    def __init__(self, parents: NDArray[np.intp]) -> None:
+        n = self.n = len(parents)
+        roots = np.flatnonzero(parents < 0)
+        self.roots: int | NDArray[np.intp] = int(roots[0]) if len(roots) == 1 else roots
+        self.parent_self = np.where(parents < 0, np.arange(n), parents)
+        self.jumps = _pointer_jumps(parents)
+
+
+def _local(top: _Topology, qt: NDArray[np.float32]) -> NDArray[np.float32]:
+    """``conj(q(parent)) * q(k)`` on ``(4, bones)``; roots keep their global rotation."""
+    p = qt[:, top.parent_self]
+    out: NDArray[np.float32] = _TO_LOCAL_T @ (p[:, None, :] * qt[None, :, :]).reshape(16, -1)
+    out[:, top.roots] = qt[:, top.roots]
+    return out
+
+
+def _global(top: _Topology, qt: NDArray[np.float32]) -> NDArray[np.float32]:
+    """Compose parent-relative rotations from the roots down on ``(4, bones)`` (pointer
+    jumping: after step j every bone holds the product over its 2^j nearest ancestors,
+    so a chain of depth D costs ceil(log2(D)) vectorised products; column ``bones`` is
+    the identity that roots point to)."""
+    n = top.n
+    g = np.empty((4, n + 1), dtype=_F32)
+    g[:, :n] = qt
+    g[:, n] = quat.IDENTITY
+    for anc in top.jumps:
+        a = g[:, anc]
+        g[:, :n] = _PRODUCT_T @ (a[:, None, :] * g[None, :, :n]).reshape(16, -1)
+    return g[:, :n]
 
 
 def _block_inverse(m: NDArray[np.float64]) -> NDArray[np.float32]:

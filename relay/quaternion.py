@@ -198,7 +198,11 @@ class EulerPlan:
         extrinsic = order.islower()
         axes_order = order.upper()[::-1] if extrinsic else order
         idx = [_AXIS[c] for c in axes_order]
-        self._entries = np.stack([MATRIX[:, :, idx[a], idx[b]].reshape(16) for a, b in _ENTRIES])
+        # rows: p00, -p01, p02, -p12, p22, p11, p21 of the re-indexed matrix
+        signs = np.array([1.0, -1.0, 1.0, -1.0, 1.0, 1.0, 1.0])[:, None]
+        self._entries = signs * np.stack(
+            [MATRIX[:, :, idx[a], idx[b]].reshape(16) for a, b in _ENTRIES]
+        )
         sign = 1.0 if axes_order in ("XYZ", "YZX", "ZXY") else -1.0
         out = np.eye(3)[::-1] if extrinsic else np.eye(3)
         self._finish = np.ascontiguousarray(out * sign * (180.0 / np.pi))
@@ -206,14 +210,15 @@ class EulerPlan:
     def degrees(self, qt: FloatArray) -> FloatArray:
         q = np.asarray(qt, dtype=np.float64)
         qq = (q[:, None, :] * q[None, :, :]).reshape(16, -1)
-        p00, p01, p02, p12, p22, p11, p21 = self._entries @ qq
-        cb = np.hypot(p00, p01)
-        b = np.arctan2(p02, cb)
-        a = np.arctan2(-p12, p22)
-        c = np.arctan2(-p01, p00)
-        lock = cb < _LOCK
-        if lock.any():
-            a = np.where(lock, np.arctan2(p21, p11), a)
-            c = np.where(lock, 0.0, c)
-        out: FloatArray = self._finish @ np.stack([a, b, c])
+        p00, m01, p02, m12, p22, p11, p21 = self._entries @ qq
+        angles = np.empty((3, q.shape[-1]))
+        cb = np.hypot(p00, m01)
+        np.arctan2(m12, p22, out=angles[0])
+        np.arctan2(p02, cb, out=angles[1])
+        np.arctan2(m01, p00, out=angles[2])
+        if q.shape[-1] and cb.min() < _LOCK:
+            lock = cb < _LOCK
+            angles[0] = np.where(lock, np.arctan2(p21, p11), angles[0])
+            angles[2] = np.where(lock, 0.0, angles[2])
+        out: FloatArray = self._finish @ angles
         return out

@@ -318,10 +318,25 @@ def _opts(contract: Contract) -> dict[str, str]:
     return {"coords": contract.coords, "vectors": "world", "accel": "m/s2"}
 
 
-def test_payload_of_the_wrong_size_for_local_rotations() -> None:
+def test_payload_sizes_for_local_rotations() -> None:
+    # a 21-bone body through a 59-bone table: its first 21 bones are a skeleton
+    data = random_frame(21, 15)
+    for options, export in (
+        ({"rotations": "local"}, Export()),
+        ({"coords": "unity"}, Export(orientation="bone-local")),
+    ):
+        big = Converter(parse_contract(options), export, SKELETON).convert(data).data
+        body = get_skeleton("axis-neuron", 21)
+        small = Converter(parse_contract(options), export, body).convert(data).data
+        np.testing.assert_array_equal(big, small)
     conv = Converter(parse_contract({"rotations": "local"}), Export(), SKELETON)
-    with pytest.raises(ValueError, match="bones"):
-        conv.convert(random_frame(21, 15))
+    with pytest.raises(ValueError, match="60 bones"):
+        conv.convert(random_frame(60, 15))
+    with pytest.raises(ValueError, match="10 bones"):  # bone 7's parent is bone 17
+        conv.convert(random_frame(10, 15))
+    # without local rotations the size does not matter
+    conv = Converter(parse_contract({"coords": "unity"}), Export(), SKELETON)
+    assert conv.convert(random_frame(60, 15)).data.shape == (60, 16)
 
 
 def test_all_combinations_construct_or_refuse_cleanly() -> None:
