@@ -225,7 +225,8 @@ def test_bvh_parser_reads_the_recording_and_refuses_garbage() -> None:
     assert bvh.frame_time == pytest.approx(0.008)
     with pytest.raises(ValueError, match="motion values"):
         parse_bvh(
-            "HIERARCHY\nROOT Hips\n{\nOFFSET 0 0 0\nCHANNELS 0\n}\nMOTION\nFrames: 2\nFrame Time: 0.1\n1 2\n"
+            "HIERARCHY\nROOT Hips\n{\nOFFSET 0 0 0\nCHANNELS 0\n}\n"
+            "MOTION\nFrames: 2\nFrame Time: 0.1\n1 2\n"
         )
     with pytest.raises(ValueError, match="HIERARCHY"):
         parse_bvh("not a bvh")
