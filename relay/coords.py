@@ -423,8 +423,6 @@ class Converted:
 
 
 _F32 = np.float32
-_TO_LOCAL_T = np.ascontiguousarray(quat.product_tensor(conj_left=True, dtype=_F32).T)
-_PRODUCT_T = np.ascontiguousarray(quat.product_tensor(dtype=_F32).T)
 _ORDER = [0, 1, 2, 3, 4, 5, 7, 8, 9, 6, 10, 11, 12, 13, 14, 15]
 """Output columns for ``quat=xyzw``."""
 _ORDER_ROWS = [1, 2, 3, 0]
@@ -536,7 +534,7 @@ class Converter:
             np.ascontiguousarray(w_inv.reshape(96, 6).T, dtype=_F32) if nonlinear else None
         )
         self._parents = np.asarray(skeleton.parents, dtype=np.intp)
-        self._topologies: dict[int, _Topology] = {}
+        self._topologies: dict[int, quat.Topology] = {}
         self.is_identity = (
             np.array_equal(m, np.eye(16))
             and self._bias is None
@@ -565,7 +563,7 @@ class Converter:
         qt = np.ascontiguousarray(out[:, 6:10].T)
         if self._to_local or self._to_global:
             top = self._topology(data.shape[0])
-            qt = _local(top, qt) if self._to_local else _global(top, qt)
+            qt = top.to_local(qt) if self._to_local else top.to_global(qt)
         euler = None
         if self._euler is not None:
             euler = np.ascontiguousarray(self._euler.degrees(qt).T, dtype=_F32)
@@ -583,7 +581,7 @@ class Converter:
         if self._to_local or self._to_global:
             top = self._topology(x.shape[0])
             qt = np.ascontiguousarray(x[:, 6:10].T)
-            x[:, 6:10] = (_global(top, qt) if self._to_local else _local(top, qt)).T
+            x[:, 6:10] = (top.to_global(qt) if self._to_local else top.to_local(qt)).T
         if self._bias is not None:
             x -= self._bias
         src: NDArray[np.float32] = x @ self._m_inv
@@ -594,7 +592,7 @@ class Converter:
             src[:, 10:16] += (self._w_inv_t @ v).T
         return src
 
-    def _topology(self, n: int) -> _Topology:
+    def _topology(self, n: int) -> quat.Topology:
         """The parent tables for an ``n``-bone payload: the skeleton's, or its first ``n``
         bones when they form a skeleton of their own (a 21-bone body in a 59 table)."""
         top = self._topologies.get(n)
@@ -605,42 +603,8 @@ class Converter:
                     f"a payload of {n} bones does not fit the skeleton {self.skeleton.name} "
                     f"of {len(self._parents)} bones"
                 )
-            top = self._topologies[n] = _Topology(parents)
+            top = self._topologies[n] = quat.Topology(parents)
         return top
-
-
-class _Topology:
-    """Precomputed parent gathers for local and global rotations."""
-
-    def __init__(self, parents: NDArray[np.intp]) -> None:
-        n = self.n = len(parents)
-        roots = np.flatnonzero(parents < 0)
-        self.roots: int | NDArray[np.intp] = int(roots[0]) if len(roots) == 1 else roots
-        self.parent_self = np.where(parents < 0, np.arange(n), parents)
-        self.jumps = _pointer_jumps(parents)
-
-
-def _local(top: _Topology, qt: NDArray[np.float32]) -> NDArray[np.float32]:
-    """``conj(q(parent)) * q(k)`` on ``(4, bones)``; roots keep their global rotation."""
-    p = qt[:, top.parent_self]
-    out: NDArray[np.float32] = _TO_LOCAL_T @ (p[:, None, :] * qt[None, :, :]).reshape(16, -1)
-    out[:, top.roots] = qt[:, top.roots]
-    return out
-
-
-def _global(top: _Topology, qt: NDArray[np.float32]) -> NDArray[np.float32]:
-    """Compose parent-relative rotations from the roots down on ``(4, bones)`` (pointer
-    jumping: after step j every bone holds the product over its 2^j nearest ancestors,
-    so a chain of depth D costs ceil(log2(D)) vectorised products; column ``bones`` is
-    the identity that roots point to)."""
-    n = top.n
-    g = np.empty((4, n + 1), dtype=_F32)
-    g[:, :n] = qt
-    g[:, n] = quat.IDENTITY
-    for anc in top.jumps:
-        a = g[:, anc]
-        g[:, :n] = _PRODUCT_T @ (a[:, None, :] * g[None, :, :n]).reshape(16, -1)
-    return g[:, :n]
 
 
 def _block_inverse(m: NDArray[np.float64]) -> NDArray[np.float32]:
@@ -659,14 +623,3 @@ def _block_inverse(m: NDArray[np.float64]) -> NDArray[np.float32]:
         if sub.any():
             inv[block, block] = np.linalg.inv(sub)
     return inv.astype(_F32)
-
-
-def _pointer_jumps(parents: NDArray[np.intp]) -> list[NDArray[np.intp]]:
-    """Ancestor index arrays for pointer-jumping composition (-1 -> the identity row n)."""
-    n = len(parents)
-    anc = np.where(parents < 0, n, parents)
-    steps: list[NDArray[np.intp]] = []
-    while np.any(anc < n):
-        steps.append(anc.copy())
-        anc = np.append(anc, n)[anc]
-    return steps

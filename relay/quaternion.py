@@ -222,3 +222,56 @@ class EulerPlan:
             angles[2] = np.where(lock, 0.0, angles[2])
         out: FloatArray = self._finish @ angles
         return out
+
+
+_TO_LOCAL_T = np.ascontiguousarray(product_tensor(conj_left=True, dtype=np.float32).T)
+_PRODUCT_T = np.ascontiguousarray(product_tensor(dtype=np.float32).T)
+
+
+class Topology:
+    """A skeleton's parent table, precomputed for local and global rotations of every bone
+    at once. Quaternions come as rows, ``(4, bones)`` float32 (``w, x, y, z``): numpy's
+    inner loops then run over the bones.
+    """
+
+    def __init__(self, parents: NDArray[np.intp] | list[int] | tuple[int, ...]) -> None:
+        parents = np.asarray(parents, dtype=np.intp)
+        n = self.n = len(parents)
+        roots = np.flatnonzero(parents < 0)
+        self.roots: int | NDArray[np.intp] = int(roots[0]) if len(roots) == 1 else roots
+        self.parent_self = np.where(parents < 0, np.arange(n), parents)
+        self.jumps = _pointer_jumps(parents)
+
+    def to_local(self, qt: FloatArray) -> FloatArray:
+        """``conj(q(parent)) * q(k)``; roots keep their global rotation."""
+        p = qt[:, self.parent_self]
+        out: FloatArray = _TO_LOCAL_T @ (p[:, None, :] * qt[None, :, :]).reshape(16, -1)
+        out[:, self.roots] = qt[:, self.roots]
+        return out
+
+    def to_global(self, qt: FloatArray) -> FloatArray:
+        """Parent-relative rotations composed from the roots down, by pointer jumping:
+        after step j every bone holds the product over its 2^j nearest ancestors, so a
+        chain of depth D costs ceil(log2(D)) vectorised products (column ``n`` of the work
+        array is the identity that roots point to)."""
+        n = self.n
+        g = np.empty((4, n + 1), dtype=np.float32)
+        g[:, :n] = qt
+        g[:, n] = IDENTITY
+        for anc in self.jumps:
+            a = g[:, anc]
+            g[:, :n] = _PRODUCT_T @ (a[:, None, :] * g[None, :, :n]).reshape(16, -1)
+        return g[:, :n]
+
+
+def _pointer_jumps(parents: NDArray[np.intp]) -> list[NDArray[np.intp]]:
+    """Ancestor index arrays for pointer-jumping composition (-1 -> the identity column)."""
+    n = len(parents)
+    anc = np.where(parents < 0, n, parents)
+    steps: list[NDArray[np.intp]] = []
+    while np.any(anc < n):
+        if len(steps) > n.bit_length():
+            raise ValueError("bone parents contain a cycle")
+        steps.append(anc.copy())
+        anc = np.append(anc, n)[anc]
+    return steps

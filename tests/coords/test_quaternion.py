@@ -73,3 +73,20 @@ def test_bad_orders(order: str) -> None:
         quat.EulerPlan(order)
     with pytest.raises(ValueError, match="euler order"):
         quat.to_euler(np.array([1.0, 0, 0, 0]), order)
+
+
+def test_topology_refuses_a_cycle() -> None:
+    with pytest.raises(ValueError, match="cycle"):
+        quat.Topology([-1, 2, 1])
+
+
+def test_topology_round_trip_on_a_long_chain() -> None:
+    n = 40  # one chain, depth 40: six pointer-jumping steps
+    top = quat.Topology([-1, *range(n - 1)])
+    r, q = _random(n, 9)
+    local = top.to_local(q.T.astype(np.float32))
+    np.testing.assert_allclose(top.to_global(local), q.T, atol=2e-5)
+    expect = r[0]
+    for k in range(1, n):
+        expect = expect * Rotation.from_quat(local[:, k].astype(np.float64), scalar_first=True)
+    same_rotation(top.to_global(local)[:, -1][None], expect.as_quat(scalar_first=True)[None], 2e-5)
