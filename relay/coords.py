@@ -38,6 +38,20 @@ are one vectorised Hamilton product with a parent gather, global rotations from 
 export a pointer-jumping composition (``ceil(log2(depth))`` products), world vectors one
 trilinear product in ``q, q, v``.
 
+Accelerations and gyro: ``vectors=sensor`` means in the sensor frame (as measured; ``C``
+leaves them alone, units still apply); ``vectors=world`` means in the target's world axes.
+An export in the sensor frame is turned into the world by the sensor-global orientation;
+an export already in Global is converted like any world vector, or, for ``vectors=sensor``,
+turned back into the sensor frame. Whatever needs the sensor's orientation is refused
+(ContractError on ``vectors``) unless orientations are exported as ``sensor-global``.
+``gravity=remove`` (with ``vectors=world`` only) adds the downward 1 g back to a specific
+force that reads 1 g up at rest (``Export.gravity="up"``), or subtracts it when the export
+says a resting sensor reads 1 g down. ``accel=m/s2`` uses 9.80665 m/s^2 per g and the
+contract's lengths (``units=cm``: cm/s^2).
+
+:meth:`Converter.invert` is the exact inverse of :meth:`Converter.convert` (to float32
+precision): the source's payload back from a converted one.
+
 Euler angles (``euler=``) are scipy's convention: uppercase intrinsic (``XYZ`` means
 ``R = Rx(a) Ry(b) Rz(c)``), lowercase extrinsic (``xyz``: ``R = Rz(c) Ry(b) Rx(a)``), the
 angles in degrees in the order of the letters, decomposing the output rotation matrix
@@ -477,8 +491,9 @@ class Converter:
         m[7:10, 7:10] = d_quat * c_quat.T
         bias = np.zeros(16)
 
-        # Vectors: (source frame, wanted frame) -> linear, or rotated by the sensor's own
-        # orientation (needs sensor-global). forward[i] = (pre, post, transpose).
+        # Vectors, per quantity: sensor -> sensor and global -> world are linear (in m);
+        # sensor -> world and global -> sensor turn by the sensor's own orientation R(q),
+        # which only a sensor-global export carries (in w, a trilinear form in q, q, v).
         want = contract.vectors
         w = np.zeros((16, 6, 6))
         w_inv = np.zeros((16, 6, 6))
