@@ -255,9 +255,12 @@ def _axes(value: object, heading: float) -> tuple[str, str, str]:
     if len(set(words)) != 3:
         raise ContractError("axes", str(value), f"a word given twice; {allowed}")
     c = _matrix(words, heading)
-    if not np.allclose(c @ c.T, np.eye(3), atol=1e-9):
+    dots = c @ c.T
+    if not np.allclose(dots, np.eye(3), atol=1e-9):
+        i, j = next((i, j) for i, j in ((0, 1), (0, 2), (1, 2)) if abs(dots[i, j]) > 1e-9)
         at = f" at heading {heading:g}" if any(w in RELATIVE_WORDS for w in words) else ""
-        raise ContractError("axes", str(value), f"two axes are not perpendicular{at}; {allowed}")
+        how = "are on one line" if abs(dots[i, j]) > 1 - 1e-9 else "are not perpendicular"
+        raise ContractError("axes", str(value), f"{words[i]} and {words[j]} {how}{at}; {allowed}")
     return words[0], words[1], words[2]
 
 

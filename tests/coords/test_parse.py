@@ -309,3 +309,18 @@ def test_contract_fields_default_to_native() -> None:
     assert Contract() == NATIVE
     assert NATIVE.target_axes is None
     assert Contract(coords="unity").target_axes == ("right", "up", "forward")
+
+
+@pytest.mark.parametrize(
+    ("options", "says"),
+    [
+        ({"axes": "left,right,up"}, "left and right are on one line"),
+        ({"axes": "up,north,down"}, "up and down are on one line"),
+        ({"axes": "forward,north,up"}, "forward and north are on one line at heading 0"),
+        ({"axes": "forward,east,up", "heading": "30"}, "not perpendicular at heading 30"),
+        ({"axes": "forward,forward,up"}, "a word given twice"),
+    ],
+)
+def test_axes_errors_say_why(options: dict[str, str], says: str) -> None:
+    with pytest.raises(ContractError, match=says):
+        parse_contract(options)
