@@ -139,6 +139,35 @@ def encode_frame(frame: Frame) -> bytes:
     return header + payload + frame.extra
 
 
+def unit_quaternions(body: FloatArray, tol: np.float32) -> NDArray[np.bool_]:
+    """Per frame of a ``(k, n, 16)`` batch: is every quaternion (floats 6-9 of each bone,
+    calc-stream.md section 3) of unit squared norm within ``tol``? NaN fails."""
+    q = body[:, :, 6:10]
+    sq = np.einsum("ijk,ijk->ij", q, q)
+    np.subtract(sq, np.float32(1.0), out=sq)
+    np.abs(sq, out=sq)
+    ok: NDArray[np.bool_] = sq.max(axis=1) <= tol
+    return ok
+
+
+def payload_bodies(pay: FloatArray, n: int, placement: ContactPlacement) -> FloatArray:
+    """The ``(k, n, 16)`` bone data of ``k`` payloads (rows of ``16 n + 2`` or more
+    floats) under a contact placement (calc-stream.md section 3)."""
+    if placement == "end" or n <= 21:
+        return pay[:, : 16 * n].reshape(len(pay), n, 16)
+    # contacts right after bone 21: copy the bones around them.
+    body = np.empty((len(pay), 16 * n), dtype=np.float32)
+    body[:, : 21 * 16] = pay[:, : 21 * 16]
+    body[:, 21 * 16 :] = pay[:, 21 * 16 + 2 : 16 * n + 2]
+    body.flags.writeable = False
+    return body.reshape(len(pay), n, 16)
+
+
+def contact_index(n: int, placement: ContactPlacement) -> int:
+    """Float index of contactL in a payload of ``n`` bones (calc-stream.md section 3)."""
+    return 21 * 16 if (n > 21 and placement == "after-body") else 16 * n
+
+
 class _Layout:
     """What a DataCount means: bones, extra floats, where the contacts sit."""
 
@@ -150,8 +179,8 @@ class _Layout:
         self.extra = count - 16 * n - 2
         # Float index of contactL in the payload per placement (calc-stream.md section 3).
         self.contact_at: dict[ContactPlacement, int] = {
-            "after-body": 21 * 16 if n > 21 else n * 16,
-            "end": n * 16,
+            "after-body": contact_index(n, "after-body"),
+            "end": contact_index(n, "end"),
         }
 
     @property
@@ -456,27 +485,6 @@ class BinaryDecoder:
 
     # -- plausibility and frames --------------------------------------------------------
 
-    def _quat_ok(self, body: FloatArray) -> NDArray[np.bool_]:
-        """Per frame: are all quaternions (floats 6-9 of each bone) of unit norm?"""
-        q = body[:, :, 6:10]
-        sq = np.einsum("ijk,ijk->ij", q, q)
-        np.subtract(sq, np.float32(1.0), out=sq)
-        np.abs(sq, out=sq)
-        ok: NDArray[np.bool_] = sq.max(axis=1) <= self._tol
-        return ok
-
-    def _body(self, pay: FloatArray, layout: _Layout, placement: ContactPlacement) -> FloatArray:
-        """The ``(k, n, 16)`` bone data of a batch under a contact placement."""
-        n = layout.n
-        if placement == "end" or not layout.has_placement:
-            return pay[:, : 16 * n].reshape(len(pay), n, 16)
-        # section 3: contacts right after bone 21; copy the bones around them.
-        body = np.empty((len(pay), 16 * n), dtype=np.float32)
-        body[:, : 21 * 16] = pay[:, : 21 * 16]
-        body[:, 21 * 16 :] = pay[:, 21 * 16 + 2 : 16 * n + 2]
-        body.flags.writeable = False
-        return body.reshape(len(pay), n, 16)
-
     def _emit_batch(
         self, buf: bytes, run: list[tuple[int, tuple[Any, ...]]], layout: _Layout
     ) -> int:
@@ -492,16 +500,16 @@ class BinaryDecoder:
         placements: list[ContactPlacement]
         if not layout.has_placement or self._placement is not None:
             placement: ContactPlacement = self._placement or "after-body"
-            body = self._body(pay, layout, placement)
-            ok = finite & self._quat_ok(body)
+            body = payload_bodies(pay, layout.n, placement)
+            ok = finite & unit_quaternions(body, self._tol)
             good = k if ok.all() else int(np.argmin(ok))
             placements = [placement] * good
             bodies = {placement: body}
         else:
             # section 3: detect the placement; only one reading gives unit quaternions.
-            bodies = {pl: self._body(pay, layout, pl) for pl in ("after-body", "end")}
-            ok_a = finite & self._quat_ok(bodies["after-body"])
-            ok_e = finite & self._quat_ok(bodies["end"])
+            bodies = {pl: payload_bodies(pay, layout.n, pl) for pl in ("after-body", "end")}
+            ok_a = finite & unit_quaternions(bodies["after-body"], self._tol)
+            ok_e = finite & unit_quaternions(bodies["end"], self._tol)
             placements = []
             good = k
             for i in range(k):
