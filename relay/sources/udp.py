@@ -45,18 +45,18 @@ class _Receiver(asyncio.DatagramProtocol):
         t = time.time()  # the arrival stamp, before decoding
         src = self.source
         src.datagrams += 1
-        feeder = self.feeders.get(addr)
-        if feeder is None:
-            if len(self.feeders) >= src.max_senders:
-                old, _ = self.feeders.popitem(last=False)
-                src.senders_evicted += 1
-                log.warning("udp source %s: too many senders, forgetting %s", src.url, old)
-            feeder = self.feeders[addr] = src.new_feeder(self.sink)
-            src.senders_seen += 1
-            log.info("udp source %s: datagrams from %s", src.url, addr)
-        else:
-            self.feeders.move_to_end(addr)
         try:
+            feeder = self.feeders.get(addr)
+            if feeder is None:
+                if len(self.feeders) >= src.max_senders:
+                    old, _ = self.feeders.popitem(last=False)
+                    src.senders_evicted += 1
+                    log.warning("udp source %s: too many senders, forgetting %s", src.url, old)
+                feeder = self.feeders[addr] = src.new_feeder(self.sink)
+                src.senders_seen += 1
+                log.info("udp source %s: datagrams from %s", src.url, addr)
+            else:
+                self.feeders.move_to_end(addr)
             feeder.feed(data, t)
         except Exception as exc:  # a bug in the sink or decoder: surface it from run()
             if not self.failed.done():
