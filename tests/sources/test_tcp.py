@@ -246,3 +246,19 @@ async def test_statistics_before_running() -> None:
         "gravity": "up",
     }
     assert stats["frames"] == 0 and stats["reconnects"] == 0
+
+
+async def test_string_frames_arrive_as_text_wire() -> None:
+    from relay.protocol.text import encode_text
+
+    from .standins import make_frame
+
+    lines = [encode_text(make_frame(i)) for i in range(6)]
+    async with AxisNeuronStandIn(send_then_hold([b"".join(lines[:3]), *lines[3:]])) as server:
+        sink = RecordingSink()
+        task = await run_source(source_from_url(server.url + "?format=text"), sink)
+        await sink.wait_frames(6)
+        await stop(task)
+    assert sink.indices == list(range(6))
+    assert all(p.wire == "text" for p in sink.frames)
+    assert [p.raw for p in sink.frames] == lines
