@@ -2,6 +2,8 @@
 contract, and every bad value refused with the option, the value and what is allowed."""
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from relay.coords import (
     CONTRACT_OPTIONS,
@@ -324,3 +326,48 @@ def test_contract_fields_default_to_native() -> None:
 def test_axes_errors_say_why(options: dict[str, str], says: str) -> None:
     with pytest.raises(ContractError, match=says):
         parse_contract(options)
+
+
+VALUES = st.one_of(
+    st.text(max_size=20),
+    st.sampled_from(
+        [
+            "unity",
+            "native",
+            "left,up,forward",
+            "90",
+            "nan",
+            "cm",
+            "m/s2",
+            "xyzw",
+            "local",
+            "world",
+            "remove",
+            "ZXY",
+            "1e999",
+            "-0",
+            " ",
+            ",",
+            "forward,,up",
+        ]
+    ),
+)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.dictionaries(st.sampled_from(CONTRACT_OPTIONS), VALUES, max_size=6))
+def test_any_options_give_a_contract_or_a_contract_error(options: dict[str, str]) -> None:
+    error: ContractError | None = None
+    try:
+        contract = parse_contract(options)
+    except ContractError as err:
+        error = err
+    if error is not None:
+        assert error.option in CONTRACT_OPTIONS
+        assert error.value == options[error.option]
+        assert error.allowed
+        return
+    assert hash(contract) == hash(parse_contract(options))
+    d = describe(contract)
+    assert len(d["axes"]) == 3  # type: ignore[arg-type]
+    assert d["handedness"] in ("right", "left")
