@@ -113,7 +113,7 @@ def encode_text(frame: Frame) -> bytes:
     return (head + body + " ||").encode("ascii") + LINE_END
 
 
-class _Header:
+class ChannelHeader:
     """A channel-header line turned into a column map for one payload size."""
 
     __slots__ = ("columns", "count", "n", "perm", "placement")
@@ -127,7 +127,7 @@ class _Header:
         self.placement: ContactPlacement = "after-body" if (n > 21 and at == 21 * 16) else "end"
 
 
-def _parse_header(tokens: list[str]) -> _Header | None:
+def parse_channel_header(tokens: list[str]) -> ChannelHeader | None:
     """Columns -> map, or None when they do not name every float of an n-bone frame."""
     targets: list[int] = []
     bones = 0
@@ -155,7 +155,7 @@ def _parse_header(tokens: list[str]) -> _Header | None:
         "contactL" if p == 16 * n else "contactR" if p == 16 * n + 1 else t
         for p, t in zip(perm.tolist(), tokens, strict=True)
     )
-    return _Header(columns, n, perm)
+    return ChannelHeader(columns, n, perm)
 
 
 class TextDecoder:
@@ -195,7 +195,7 @@ class TextDecoder:
         self._tol = np.float32(quat_tolerance)
         self._forced = contacts != "auto"
         self._placement: ContactPlacement | None = None if contacts == "auto" else contacts
-        self._headers: dict[int, _Header] = {}
+        self._headers: dict[int, ChannelHeader] = {}
         self._tail = b""
         self._skipping = False
         self._eof = False
@@ -399,7 +399,7 @@ class TextDecoder:
         self._frames += 1
 
     def _header(self, tokens: list[bytes], raw: bytes) -> None:
-        header = _parse_header([t.decode("ascii", "replace") for t in tokens])
+        header = parse_channel_header([t.decode("ascii", "replace") for t in tokens])
         if header is None or header.count not in self._layouts:
             self._discard(len(raw), BAD_HEADER)
             return
