@@ -64,7 +64,9 @@ def _time(fn: Callable[[], int], repeats: int) -> tuple[float, int]:
     return statistics.median(rates), count
 
 
-def _decode(factory: Callable[[], BinaryDecoder | TextDecoder], stream: bytes) -> Callable[[], int]:
+def _decode(
+    factory: Callable[[], BinaryDecoder | TextDecoder], stream: bytes
+) -> Callable[[], int]:
     chunks = [stream[i : i + CHUNK] for i in range(0, len(stream), CHUNK)]
 
     def go() -> int:
