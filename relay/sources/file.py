@@ -28,7 +28,6 @@ file that cannot be opened raises from ``run()``.
 from __future__ import annotations
 
 import asyncio
-import importlib
 import logging
 import time
 from collections.abc import Iterator
@@ -179,19 +178,24 @@ class FileSource(StreamSource):
 
     async def _replay_calc(self, sink: IngestSink) -> None:
         from relay.protocol.binary import encode_frame
+        from relay.protocol.calcfile import read_calc
+        from relay.protocol.text import encode_text
 
-        read_calc = importlib.import_module("relay.protocol.calcfile").read_calc
-        calc = read_calc(self.path.read_text(encoding="utf-8", errors="replace"))
-        frames = list(calc.frames)
-        file_rate = getattr(calc, "rate", None)
-        rate = self.rate or (float(file_rate) if file_rate else 120.0)
-        self.meta = {"rate": rate, "frames": len(frames)}
+        calc = read_calc(self.path)  # CalcFileError (a ValueError) if it is not one
+        frames = calc.frames
+        rate = self.rate or 1.0 / calc.frame_time
+        self.meta = {
+            "rate": rate,
+            "frames": len(frames),
+            "bones": calc.n_bones,
+            "skipped_rows": calc.skipped_rows,
+            "contact_placement": calc.contact_placement,
+        }
+        if calc.skipped_rows:
+            self.problem = f"{calc.skipped_rows} malformed rows skipped"
         wire: Wire = "text" if self.format == "text" else "binary"
-        if wire == "text":
-            encode_text = importlib.import_module("relay.protocol.text").encode_text
-            raws = [encode_text(f) for f in frames]
-        else:
-            raws = [encode_frame(f) for f in frames]
+        encode = encode_text if wire == "text" else encode_frame
+        raws = [encode(f) for f in frames]
         loop = asyncio.get_running_loop()
         start = loop.time()
         k = 0
@@ -200,7 +204,7 @@ class FileSource(StreamSource):
                 await self._pace(start, k / rate, k + 1)
                 k += 1
                 self.records += 1
-                t = time.time()
+                t = time.time()  # stamped now, at publish
                 self.counters.bytes_in += len(raw)
                 self.counters.frames += 1
                 self.counters.last_arrival = t

@@ -17,7 +17,6 @@ re-synchronising).
 
 from __future__ import annotations
 
-import importlib
 import logging
 import random
 import time
@@ -27,7 +26,10 @@ from typing import Any, Literal, Protocol
 
 from relay.coords import Export
 from relay.model import ContactPlacement
+from relay.protocol.auto import AutoDecoder
+from relay.protocol.binary import BinaryDecoder
 from relay.protocol.events import BytesDiscarded, Event, FrameReceived, HeaderReceived
+from relay.protocol.text import TextDecoder
 from relay.skeleton import SkeletonVariant
 from relay.sources.base import IngestSink, Source, Wire
 
@@ -54,15 +56,12 @@ class Decoder(Protocol):
 
 
 def make_decoder(fmt: WireFormat, contacts: ContactsOption) -> Decoder:
-    """A fresh decoder for one byte stream (imported lazily: the codec module owns it)."""
-    module, name = {
-        "binary": ("relay.protocol.binary", "BinaryDecoder"),
-        "text": ("relay.protocol.text", "TextDecoder"),
-        "auto": ("relay.protocol.auto", "AutoDecoder"),
-    }[fmt]
-    cls = getattr(importlib.import_module(module), name)
-    decoder: Decoder = cls(contacts=contacts)
-    return decoder
+    """A fresh decoder for one byte stream."""
+    if fmt == "binary":
+        return BinaryDecoder(contacts=contacts)
+    if fmt == "text":
+        return TextDecoder(contacts=contacts)
+    return AutoDecoder(contacts=contacts)
 
 
 def wire_of(raw: bytes) -> Wire:
@@ -85,13 +84,15 @@ class StreamCounters:
     last_arrival: float | None = None
 
     def as_dict(self) -> dict[str, object]:
+        # names kept apart from the hub's own (bytes_in, discarded_bytes, detail), which
+        # count frames' bytes and overwrite keys they share when merged into /api/status
         return {
-            "bytes_in": self.bytes_in,
+            "bytes_read": self.bytes_in,
             "chunks": self.chunks,
             "frames": self.frames,
             "headers": self.headers,
-            "discarded_runs": self.discarded_runs,
-            "discarded_bytes": self.discarded_bytes,
+            "discarded_runs_total": self.discarded_runs,
+            "discarded_bytes_total": self.discarded_bytes,
             "discarded_by_reason": dict(self.discarded_by_reason),
             "last_arrival": self.last_arrival,
         }
@@ -244,7 +245,7 @@ class StreamSource(Source):
             "kind": self.kind,
             "url": self.url,
             "connection": self.connection,
-            "detail": self.detail,
+            "connection_detail": self.detail,
             "format": self.format,
             "contacts": self.contacts,
             "skeleton": self.skeleton,

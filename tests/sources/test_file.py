@@ -6,14 +6,18 @@ import asyncio
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from relay.protocol.binary import encode_frame
+from relay.protocol.calcfile import CalcFileError, write_calc
 from relay.protocol.capture import encode_break, encode_header, encode_record
+from relay.protocol.text import encode_text
 from relay.sources.base import SourceState
 from relay.sources.factory import source_from_url
 from relay.sources.file import FileSource
 
-from .standins import RecordingSink, frame_bytes, run_source, stop
+from .standins import RecordingSink, frame_bytes, make_frame, run_source, stop
 
 GARBAGE = bytes(range(1, 240))
 
@@ -160,12 +164,60 @@ async def test_missing_file_raises() -> None:
         await source.run(RecordingSink())
 
 
-async def test_not_a_capture_is_read_as_a_calc_file(tmp_path: Path) -> None:
-    pytest.importorskip("relay.protocol.calcfile")
+def write_calc_file(path: Path, n: int, bones: int = 59, frame_time: float = 1 / 120) -> Path:
+    frames = [make_frame(i, bones=bones) for i in range(n)]
+    with path.open("w", encoding="utf-8", newline="") as f:
+        write_calc(frames, f, frame_time=frame_time)
+    return path
+
+
+async def test_calc_file_replays_its_rows_as_binary_frames(tmp_path: Path) -> None:
+    path = write_calc_file(tmp_path / "take.calc", 30)
+    sink, source = await replay(f"file://{path}?speed=max")
+    assert len(sink.frames) == 30
+    assert sink.indices == list(range(30))
+    for i, p in enumerate(sink.frames):
+        assert p.wire == "binary"
+        assert p.raw == encode_frame(p.frame)
+        assert np.array_equal(p.frame.data, make_frame(i, bones=59).data)
+    assert [s for s, _, _ in sink.states] == [SourceState.ENDED]
+    stats = source.statistics()
+    assert stats["content"] == "calc" and stats["frames"] == 30
+    assert stats["meta"]["rate"] == pytest.approx(120.0)  # type: ignore[index]
+
+
+async def test_calc_file_as_text_frames(tmp_path: Path) -> None:
+    path = write_calc_file(tmp_path / "take.calc", 5, bones=21)
+    sink, _ = await replay(f"file://{path}?speed=max&format=text")
+    assert len(sink.frames) == 5
+    assert all(p.wire == "text" and p.raw == encode_text(p.frame) for p in sink.frames)
+
+
+async def test_calc_file_paced_at_its_own_frame_time_or_the_rate_option(tmp_path: Path) -> None:
+    path = write_calc_file(tmp_path / "slow.calc", 21, bones=21, frame_time=0.02)
+    sink, _ = await replay(f"file://{path}")
+    span = sink.frames[-1].t - sink.frames[0].t
+    assert span == pytest.approx(0.4, abs=0.03)  # 20 intervals of 20 ms
+    sink, _ = await replay(f"file://{path}?rate=200")
+    span = sink.frames[-1].t - sink.frames[0].t
+    assert span == pytest.approx(0.1, abs=0.03)  # rate= wins over the file's own
+
+
+async def test_calc_file_loops(tmp_path: Path) -> None:
+    path = write_calc_file(tmp_path / "l.calc", 4, bones=21)
+    source = source_from_url(f"file://{path}?loop=1&speed=4")
+    sink = RecordingSink()
+    task = await run_source(source, sink)
+    await sink.wait_frames(10)
+    await stop(task)
+    assert len(sink.frames) >= 10 and sink.states == []
+
+
+async def test_junk_is_neither_a_capture_nor_a_calc_file(tmp_path: Path) -> None:
     path = tmp_path / "junk.cap"
     path.write_bytes(b"this is neither a capture nor a calc file\n")
     source = source_from_url(f"file://{path}?speed=max")
     assert isinstance(source, FileSource)
-    with pytest.raises(ValueError):  # noqa: PT011 - the calc reader's own message
+    with pytest.raises(CalcFileError, match="no header row"):
         await source.run(RecordingSink())
     assert source.content == "calc"

@@ -50,7 +50,7 @@ async def wait_open(source: SerialSource, openings: int = 1) -> None:
 async def test_pty_frames_and_garbage() -> None:
     pty = Pty()
     try:
-        source = source_from_url(f"serial://{pty.path}?baud=921600&format=binary")
+        source = source_from_url(f"serial://{pty.path}?baud=921600")
         assert isinstance(source, SerialSource)
         assert source.port_url == pty.path and source.baudrate == 921600
         sink = RecordingSink()

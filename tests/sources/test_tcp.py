@@ -53,7 +53,7 @@ async def test_frames_flow_byte_identical_with_arrival_stamps() -> None:
     stats = source.statistics()
     assert stats["kind"] == "tcp"
     assert stats["frames"] == 40
-    assert stats["bytes_in"] == 40 * len(frame_bytes(0))
+    assert stats["bytes_read"] == 40 * len(frame_bytes(0))
     assert stats["connections"] == 1
     assert stats["format"] == "binary"
     assert sink.states == []
@@ -61,7 +61,6 @@ async def test_frames_flow_byte_identical_with_arrival_stamps() -> None:
 
 
 async def test_auto_format_decodes_binary() -> None:
-    pytest.importorskip("relay.protocol.auto")
     async with AxisNeuronStandIn(stream_frames(rate=500, count=5)) as server:
         sink = RecordingSink()
         task = await run_source(source_from_url(server.url), sink)

@@ -16,8 +16,6 @@ GARBAGE = bytes(range(1, 250)) * 4
 async def started(
     url: str, sink: RecordingSink
 ) -> tuple[UdpSource, asyncio.Task[None], tuple[str, int]]:
-    if "format=" not in url:
-        url += ("&" if "?" in url else "?") + "format=binary"
     source = source_from_url(url)
     assert isinstance(source, UdpSource)
     task = await run_source(source, sink)
@@ -107,7 +105,7 @@ async def test_garbage_and_oversize_datagrams_cost_only_their_bytes() -> None:
     await stop(task)
     assert sink.indices == [0, 1, 2, 3, 4, 5]
     assert sum(c for c, _ in sink.discarded) == len(GARBAGE) + len(big)
-    assert source.statistics()["discarded_bytes"] == len(GARBAGE) + len(big)
+    assert source.statistics()["discarded_bytes_total"] == len(GARBAGE) + len(big)
 
 
 async def test_too_many_senders_forgets_the_quietest() -> None:
