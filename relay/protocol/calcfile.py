@@ -159,7 +159,8 @@ def _read(
             why = f"{len(values)} values, the header names {count}"
         else:
             try:
-                floats = np.array([float(v) for v in values], dtype=np.float32)
+                with np.errstate(over="ignore"):  # 1e100 becomes inf: not finite below
+                    floats = np.array([float(v) for v in values], dtype=np.float32)
             except ValueError:
                 why = "a malformed number"
             else:

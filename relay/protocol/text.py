@@ -334,7 +334,8 @@ class TextDecoder:
         ):
             avatar, values = int(tokens[0]), tokens[1:]
         try:
-            floats = np.array([float(v) for v in values], dtype=np.float32)
+            with np.errstate(over="ignore"):  # 1e100 becomes inf: implausible below
+                floats = np.array([float(v) for v in values], dtype=np.float32)
         except ValueError:
             self._discard(len(raw), MALFORMED)
             return

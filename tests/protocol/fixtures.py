@@ -149,16 +149,23 @@ def _feed(factory: Callable[[], Any], chunks: Sequence[bytes]) -> tuple[list[Eve
 
 
 def feed_all(
-    factory: Callable[[], Any], data: bytes, seed: int = 0, *, bytewise: bool = True
+    factory: Callable[[], Any],
+    data: bytes,
+    seed: int = 0,
+    *,
+    bytewise: bool = True,
+    key: Callable[[Sequence[Event]], object] | None = None,
 ) -> tuple[list[Event], Any]:
-    """Feed whole, byte by byte and in random splits; assert the same events come out."""
+    """Feed whole, byte by byte and in random splits; assert the same events come out
+    (compared through ``key``, by default ``describe``)."""
+    key = key or describe
     whole, dec = _feed(factory, [data])
     ways = [splits(data, np.random.default_rng(seed))]
     if bytewise:
         ways.append([data[i : i + 1] for i in range(len(data))])
     for chunks in ways:
         got, _ = _feed(factory, chunks)
-        assert describe(got) == describe(whole)
+        assert key(got) == key(whole)
     return whole, dec
 
 

@@ -84,7 +84,7 @@ def test_bad_rows_are_skipped_and_counted() -> None:
     lines = text.split("\r\n")
     lines.insert(7, "1\t2\t3")
     lines.insert(8, "\t".join(["abc"] * 338))
-    lines.insert(9, "\t".join(["nan"] * 338))
+    lines.insert(9, "\t".join(["1e100"] * 338))
     calc = read_calc("\n".join(lines).encode())
     assert len(calc.frames) == 3 and calc.skipped_rows == 3
     assert calc.problems[0].startswith("line 8: 3 values")

@@ -46,14 +46,7 @@ def text_describe(events):
 
 
 def feed_text(factory, data: bytes, **kw):
-    import tests.protocol.fixtures as fx
-
-    saved = fx.describe
-    fx.describe = text_describe  # type: ignore[assignment]
-    try:
-        return feed_all(factory, data, **kw)
-    finally:
-        fx.describe = saved
+    return feed_all(factory, data, key=text_describe, **kw)
 
 
 @pytest.mark.parametrize("prefix", ["index-name", "name", "index", "bare"])
@@ -249,3 +242,13 @@ def test_contact_placement_is_detected_without_header(placement) -> None:
         check(ev, spec)
     assert dec.stats()["contact_placement"] == placement
     assert dec.stats()["contact_placement_source"] == "detected"
+
+
+def test_out_of_range_numbers_are_implausible_not_errors() -> None:
+    rng = np.random.default_rng(12)
+    spec = make_spec(rng, 21)
+    values = line(spec, prefix="bare", end="").decode().split()
+    values[0] = "1e100"
+    bad = (" ".join(values) + "\n").encode()
+    events, _ = feed_text(TextDecoder, bad + line(spec), bytewise=False)
+    assert text_describe(events)[0] == ("discard", len(bad), "implausible")
