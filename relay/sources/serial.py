@@ -123,6 +123,12 @@ class _Session:
             self.ended.set_result(reason)
 
 
+def _close_if_opened(opening: asyncio.Future[serial.Serial]) -> None:
+    if not opening.cancelled() and opening.exception() is None:
+        with contextlib.suppress(Exception):
+            opening.result().close()
+
+
 class SerialSource(StreamSource):
     """A serial device or pyserial URL, reopened with backoff when it vanishes."""
 
@@ -159,8 +165,12 @@ class SerialSource(StreamSource):
         while True:
             self.open_attempts += 1
             self.connection = "connecting" if self.openings == 0 else "reconnecting"
+            opening = asyncio.ensure_future(asyncio.to_thread(self._open))
             try:
-                port = await asyncio.to_thread(self._open)
+                port = await asyncio.shield(opening)
+            except asyncio.CancelledError:
+                opening.add_done_callback(_close_if_opened)  # the thread may still open it
+                raise
             except (serial.SerialException, OSError) as exc:
                 self.open_failures += 1
                 reason = f"cannot open {self.port_url}: {exc}"

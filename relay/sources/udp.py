@@ -14,7 +14,9 @@ Binding is retried with backoff (the port may still be held by a previous proces
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
+import socket
 import time
 from collections import OrderedDict
 
@@ -32,6 +34,8 @@ from relay.sources.stream import (
 log = logging.getLogger(__name__)
 
 Address = tuple[object, ...]
+RECEIVE_BUFFER = 1 << 20
+"""SO_RCVBUF asked for: about a quarter of a second of 59-bone frames at 120 Hz x 2."""
 
 
 class _Receiver(asyncio.DatagramProtocol):
@@ -49,7 +53,8 @@ class _Receiver(asyncio.DatagramProtocol):
             feeder = self.feeders.get(addr)
             if feeder is None:
                 if len(self.feeders) >= src.max_senders:
-                    old, _ = self.feeders.popitem(last=False)
+                    old, gone = self.feeders.popitem(last=False)
+                    gone.eof(t)  # a frame it left half-sent is counted as discarded
                     src.senders_evicted += 1
                     log.warning("udp source %s: too many senders, forgetting %s", src.url, old)
                 feeder = self.feeders[addr] = src.new_feeder(self.sink)
@@ -96,6 +101,7 @@ class UdpSource(StreamSource):
         self.senders_evicted = 0
         self.receive_errors = 0
         self.bound: tuple[str, int] | None = None
+        self.receive_buffer: int | None = None
         self._receiver: _Receiver | None = None
 
     async def run(self, sink: IngestSink) -> None:
@@ -120,6 +126,13 @@ class UdpSource(StreamSource):
                 continue
             break
         self._receiver = receiver
+        sock = transport.get_extra_info("socket")
+        if sock is not None:
+            # room for bursts while the loop is busy elsewhere (the kernel may cap it)
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER)
+            with contextlib.suppress(OSError):
+                self.receive_buffer = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
         sockname = transport.get_extra_info("sockname")
         self.bound = (str(sockname[0]), int(sockname[1]))
         self.connection = "listening"
@@ -143,6 +156,7 @@ class UdpSource(StreamSource):
                 "senders_seen": self.senders_seen,
                 "senders_evicted": self.senders_evicted,
                 "receive_errors": self.receive_errors,
+                "receive_buffer": self.receive_buffer,
             }
         )
         return stats

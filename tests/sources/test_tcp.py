@@ -261,3 +261,24 @@ async def test_string_frames_arrive_as_text_wire() -> None:
     assert sink.indices == list(range(6))
     assert all(p.wire == "text" for p in sink.frames)
     assert [p.raw for p in sink.frames] == lines
+
+
+async def test_peer_stalling_mid_frame_costs_that_frame_only() -> None:
+    async def script(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, n: int) -> None:
+        if n == 0:
+            writer.write(frame_bytes(0) + frame_bytes(1)[:1000])
+            await writer.drain()
+            await asyncio.sleep(3600)  # stalls inside frame 1
+        await stream_frames(rate=500, count=3, start=10)(reader, writer, n)
+
+    async with AxisNeuronStandIn(script) as server:
+        sink = RecordingSink()
+        task = await run_source(
+            source_from_url(server.url + "?format=binary&timeout=0.3&backoff=0.05"), sink
+        )
+        await sink.wait_frames(4)
+        await stop(task)
+    assert sink.indices == [0, 10, 11, 12]
+    assert sum(c for c, _ in sink.discarded) == 1000
+    assert [s for s, _, _ in sink.states] == [SourceState.RECONNECTING]
+    assert "no data for 0.3 s" in sink.states[0][1]
