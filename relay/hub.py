@@ -65,7 +65,8 @@ class SubscriberSink(Protocol):
     default: raw payloads), ``peer`` (a string for /api/status), and
     ``request_catch_up()`` (called when a sequential subscriber fell behind: the
     publisher then calls :meth:`Hub.catch_up` whenever the transport drains; without it
-    the hub catches up on the next frames itself).
+    the hub catches up on the next frames itself), and ``is_gone() -> bool`` (the
+    connection is closing: a refused write then means gone, not slow).
     """
 
     def write(self, data: bytes) -> None: ...
@@ -91,6 +92,7 @@ class Subscriber:
     write: Callable[[bytes], None] = field(repr=False)
     can_write: Callable[[], bool] = field(repr=False)
     catch_up_hook: Callable[[], None] | None = field(repr=False, default=None)
+    gone: Callable[[], bool] | None = field(repr=False, default=None)
     state: str = CLEAN
     last_cum: int | None = None
     """The gate count of the last frame delivered (None: not known yet)."""
@@ -132,19 +134,31 @@ class _Gate:
         self._step: dict[int, tuple[float, float]] = {}
         """avatar -> (index rate the step was computed from, step)."""
         self._cell: dict[int, int] = {}
+        self._last_t: dict[int, float] = {}
         self.serial = next(_serials)
 
-    def decide(self, frame: Frame, grid: int, index_rate: float | None) -> bool:
+    def decide(self, frame: Frame, grid: int, index_rate: float | None, t: float) -> bool:
         if not matches_avatar(frame, self.avatar):
             return False
         rate = self.rate
-        if rate is None or not index_rate:
+        if rate is None:
             return True
         avatar = frame.avatar
+        if not index_rate:
+            # Until the source's rate is measured (its first frames): by arrival time.
+            last = self._last_t.get(avatar)
+            if last is not None and t - last < 0.9 / rate:
+                return False
+            self._last_t[avatar] = t
+            return True
         basis, step = self._step.get(avatar, (0.0, 1.0))
-        if not basis or abs(index_rate - basis) > 0.05 * basis:
-            # Hysteresis: the grid only moves when the source's rate really changes.
+        if not basis or abs(index_rate - basis) > 0.25 * basis:
+            # Hysteresis: the grid only moves when the source's rate really changes
+            # (Axis Neuron's own reductions halve it), not with arrival jitter.
             step = index_rate / rate
+            whole = round(step)
+            if whole >= 1 and abs(step - whole) <= 0.15 * step:
+                step = float(whole)  # 120 Hz -> 30: exactly every 4th index
             self._step[avatar] = (index_rate, step)
         if step <= 1.0:
             return True
@@ -182,7 +196,7 @@ class _RateMeter:
     """Frame rate and frame-index rate of one avatar, from the last arrivals."""
 
     def __init__(self) -> None:
-        self.points: deque[tuple[float, int]] = deque(maxlen=64)
+        self.points: deque[tuple[float, int]] = deque(maxlen=256)
         self.uses_index = False
 
     def add(self, t: float, frame_index: int, seq: int) -> int:
@@ -193,6 +207,10 @@ class _RateMeter:
             self.points.clear()  # the source restarted its count
         self.points.append((t, grid))
         return grid
+
+    def settled(self) -> bool:
+        pts = self.points
+        return len(pts) >= 16 and pts[-1][0] - pts[0][0] >= 1.0
 
     def rates(self) -> tuple[float | None, float | None]:
         pts = self.points
@@ -325,11 +343,13 @@ class Hub:
         if meter is None:
             meter = self._meters[frame.avatar] = _RateMeter()
         grid = meter.add(t, frame.frame_index, entry.seq)
-        index_rate = meter.rates()[1]
+        # The grid needs a settled rate (a second of arrivals): until then, gates
+        # decimate by arrival time.
+        index_rate = meter.rates()[1] if meter.settled() else None
         marks: dict[int, int] = {}
         passed: set[_Gate] = set()
         for gate in self._gates.values():
-            if gate.decide(frame, grid, index_rate):
+            if gate.decide(frame, grid, index_rate, t):
                 gate.cum += 1
                 marks[gate.serial] = gate.cum
                 passed.add(gate)
@@ -466,6 +486,7 @@ class Hub:
             write=sink.write,
             can_write=sink.can_write,
             catch_up_hook=getattr(sink, "request_catch_up", None),
+            gone=getattr(sink, "is_gone", None),
         )
         self._next_id += 1
         self._subscribers[rec.id] = rec
@@ -669,6 +690,9 @@ class Hub:
         if group.dirty:
             sent += self._deliver_dirty(group, entry, now)
         for rec in missed:
+            if rec.gone is not None and rec.gone():
+                self.unsubscribe(rec)  # closing, not slow: its publisher is ending it
+                continue
             clean.remove(rec)
             self._fell_behind(rec, entry, now)
         for rec in broken:

@@ -158,25 +158,27 @@ def test_sequential_catch_up_stops_when_the_transport_fills_again() -> None:
 
 
 def test_decimation_on_a_fixed_grid() -> None:
-    hub, clock = _hub(frames=256)
+    hub, clock = _hub(frames=512)
     a, b, c, full = MemorySink(), MemorySink(), MemorySink(), MemorySink()
     hub.subscribe(hub.parse("rate=30"), a)
     hub.subscribe(hub.parse("rate=30&bones=Hips"), b)
-    for i in range(40):
+    for i in range(400):
         _publish(hub, clock, i)
-        if i == 17:
+        if i == 217:
             hub.subscribe(hub.parse("rate=30&format=msgpack"), c)
-        if i == 2:
+        if i == 362:
             hub.subscribe(hub.parse(""), full)
     frames_a = [m["frame"] for m in _frames(a)]
     frames_b = [m["frame"] for m in _frames(b)]
     frames_c = [m["frame"] for m in _frames(c)]
     assert frames_a == frames_b
     assert set(frames_c) <= set(frames_a)
-    assert frames_c == [f for f in frames_a if f > 17]
-    steps = np.diff(frames_a[3:])  # once the rate is measured: every 4th frame
-    assert set(steps.tolist()) == {4}
-    assert len({f % 4 for f in frames_a[3:]}) == 1
+    assert frames_c == [f for f in frames_a if f > 217]
+    settled = [f for f in frames_a if f >= 121]  # once a second of arrivals is measured
+    assert set(np.diff(settled).tolist()) == {4}
+    assert {f % 4 for f in settled} == {0}
+    early = [f for f in frames_a if f < 121]  # before: by arrival time, about 30 Hz
+    assert 29 <= len(early) <= 31
     assert all(m["dropped"] == 0 for m in _frames(a))
     assert len(_frames(full)) == 37
 
