@@ -20,9 +20,16 @@ Rules, in the order the decoder applies them:
    Noitom's reader does. Adjacent discarded bytes form one run and one
    ``BytesDiscarded(count, reason)``; the reason is the cause of the run's first byte.
 
-Clean streams take a fast path: frames whose successor is already buffered and starts
-with a valid header are checked together, with one vectorised plausibility check per
-batch; only a frame that breaks the pattern is re-examined byte by byte.
+Clean streams take a fast path: a frame whose successor is already buffered and starts
+with a valid header needs no scan for an inner header (a truncated frame would put its
+successor's header inside it, not at its claimed end); any other frame is scanned. The
+frames of one ``receive_data`` piece are then checked together, with one vectorised
+plausibility check per batch; a frame that fails is re-examined on its own.
+
+Latency: every complete frame is decided in the call that completes it, except when its
+last 63 bytes hold what could be the start of a header (a start token with a plausible
+DataCount, or a trailing ``0xFF``: 6 frames in 20,000 of random floats): then the
+decision waits for the next bytes.
 """
 
 from __future__ import annotations
