@@ -380,3 +380,22 @@ def test_discards_helper_counts() -> None:
     raw = build_binary(make_spec(rng, 21))
     events, _ = feed_all(BinaryDecoder, garbage(rng, 9) + raw)
     assert [d.count for d in discards(events)] == [9]
+
+
+def test_a_frame_is_emitted_by_the_call_that_completes_it() -> None:
+    """Live TCP delivers one frame per read: waiting for the next one would add a frame
+    interval of latency. Only a frame whose tail could start a header may wait."""
+    rng = np.random.default_rng(22)
+    raws = [build_binary(make_spec(rng, 59)) for _ in range(300)]
+    dec = BinaryDecoder()
+    immediate = 0
+    got = []
+    for raw in raws:
+        dec.receive_data(raw)
+        events = frames(dec.events_received())
+        immediate += bool(events) and events[-1].raw == raw
+        got.extend(e.raw for e in events)
+    dec.receive_eof()
+    got.extend(e.raw for e in frames(dec.events_received()))
+    assert got == raws
+    assert immediate >= 295
