@@ -416,11 +416,15 @@ class BinaryDecoder:
                 h = unpack(buf, p)
                 kind = classify(h[0], h[5], h[10])
                 count0 = h[5]
+                start0, end0 = h[0], h[10]
                 while kind == _CALC and h[5] == count0:
                     e = p + 64 + 4 * count0
                     if e + 64 <= avail:
                         h2 = unpack(buf, e)
-                        kind = classify(h2[0], h2[5], h2[10])
+                        if h2[0] == start0 and h2[5] == count0 and h2[10] == end0:
+                            kind = _CALC  # the same header shape as the run's first
+                        else:
+                            kind = classify(h2[0], h2[5], h2[10])
                         if kind in (_CALC, _BVH):
                             run.append((p, h))
                             p = e
