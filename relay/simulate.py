@@ -32,7 +32,7 @@ DEFAULT_LISTEN = "127.0.0.1:7003"
 WRITE_BOUND = 256 * 1024
 """A client with more than this many bytes waiting misses frames until it drains."""
 MAX_UDP = 65507
-MAX_LAG = 0.25
+MAX_LAG = 2.0
 
 
 def _host_port(text: str, what: str) -> tuple[str, int]:

@@ -88,10 +88,15 @@ async def receive(
 
 
 def measured_rate(frames: list[tuple[Any, float]], avatar: int = 0) -> tuple[float, float]:
-    """(frames per second from arrival times and counts, seconds measured)."""
+    """(frames per second, seconds measured): frames counted against their arrival times,
+    as the least-squares slope, so one late wake-up at either end of a busy machine does
+    not decide it; the plain count over the span must agree within 3%."""
     mine = [(f, t) for f, t in frames if f.avatar == avatar]
     span = mine[-1][1] - mine[0][1]
-    return (len(mine) - 1) / span, span
+    slope = np.polyfit(np.arange(len(mine)), [t for _, t in mine], 1)[0]
+    rate = 1 / slope
+    assert abs((len(mine) - 1) / span / rate - 1) < 0.03
+    return rate, span
 
 
 @pytest.mark.parametrize(

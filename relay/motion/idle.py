@@ -32,7 +32,7 @@ CROSSFADE = 0.8
 """Seconds of the recording's end blended into its start."""
 SMOOTH = 0.02
 """Gaussian low-pass of the recording (s, standard deviation in time)."""
-CUTOFF = 20.0
+CUTOFF = 15.0
 """Highest frequency kept (Hz)."""
 BREATHS = 4
 """Breaths per loop."""
@@ -114,8 +114,9 @@ class Idle:
         self._k = k
         # real form: x(t) = sum_k a_k cos(w k t) + b_k sin(w k t)
         scale = np.where(k == 0, 1.0, 2.0)[:, None]
-        self._a = (c.real * scale).astype(np.float64)
-        self._b = (-c.imag * scale).astype(np.float64)
+        # C-contiguous float64 (a strided operand makes matmul skip BLAS: 100x slower)
+        self._a = np.ascontiguousarray(c.real * scale, dtype=np.float64)
+        self._b = np.ascontiguousarray(-c.imag * scale, dtype=np.float64)
         self._m = m
         self._spine = [rig.index(n) for n in ("Spine1", "Spine2", "Spine3", "Neck")]
 
@@ -129,8 +130,14 @@ class Idle:
         t = np.asarray(t, dtype=np.float64)
         local = np.broadcast_to(self._static, (*t.shape, self.rig.n, 3, 3)).copy()
         tau = (t % self.period) / self.period
-        angle = 2 * math.pi * tau[..., None] * self._k
-        x = np.cos(angle) @ self._a + np.sin(angle) @ self._b
+        angle = 2 * math.pi * tau.reshape(-1, 1) * self._k
+        cos, sin = np.cos(angle), np.sin(angle)
+        x = np.empty((angle.shape[0], self._a.shape[1]))
+        # Small products: OpenBLAS runs these on one thread (a large one would start its
+        # threads, which on a busy machine costs far more than the product itself).
+        step = max(1, 200_000 // (self._a.shape[0] * max(1, self._a.shape[1])))
+        for i in range(0, angle.shape[0], step):
+            x[i : i + step] = cos[i : i + step] @ self._a + sin[i : i + step] @ self._b
         q = x.reshape(*t.shape, -1, 4)
         q = q / np.linalg.norm(q, axis=-1, keepdims=True)
         local[..., self._moving, :, :] = quat_to_matrix(q)

@@ -168,10 +168,12 @@ class Walk:
             flex = p.elbow + p.elbow_swing * (c + 1) / 2
             local[..., ix[f"{side}ForeArm"], :, :] = rot_y(sign * flex)
             local[..., ix[f"{side}Hand"], :, :] = rot_z(np.full_like(t, sign * math.radians(10.0)))
-        for i, euler in self._fingers:
-            lag = 0.5 if rig.names[i].startswith("Left") else 0.0
-            scale = 1.0 + p.finger_flex * np.cos(w - TAU * lag)
-            local[..., i, :, :] = euler_yxz(scale[..., None] * euler)
+        if self._fingers:
+            idx = np.array([i for i, _ in self._fingers], dtype=np.intp)
+            euler = np.stack([e for _, e in self._fingers])  # (f, 3)
+            lag = np.array([0.5 if rig.names[i].startswith("Left") else 0.0 for i in idx])
+            scale = 1.0 + p.finger_flex * np.cos(w[..., None] - TAU * lag)  # (T, f)
+            local[..., idx, :, :] = euler_yxz(scale[..., None] * euler)
         # Legs: feet on their footprints, knees by inverse kinematics.
         legs: tuple[tuple[str, float, float], ...] = (
             ("Left", 0.0, self.radius - self.half_width),

@@ -9,12 +9,14 @@
 
 Frames are paced by absolute time: tick ``k`` is due at ``start + k / rate`` on the
 event loop's monotonic clock, so the rate does not drift; a tick that is late is sent at
-once, and after a stall of more than :data:`MAX_LAG` the missed ticks are skipped (and
-counted) rather than sent in a burst. Each tick publishes one frame per avatar
-(``Avatar00``, ``Avatar01``, ... with their own seeds and places on the walking circle),
-interleaved, all with frame index ``k``. Frames are computed a block at a time and reused
-lap after lap (see :class:`relay.motion.Performer`), so the steady-state cost is a few
-microseconds per frame. The source never ends by itself.
+once (so after a short stall of a busy machine the count over a few seconds still
+matches the rate), and after a stall of more than :data:`MAX_LAG` (a suspended machine)
+the missed ticks are skipped and counted rather than sent in one burst. Each tick
+publishes one frame per avatar (``Avatar00``, ``Avatar01``, ... with their own seeds
+and places on the walking circle), interleaved, all with frame index ``k``. Frames are
+computed a block at a time and reused lap after lap (see
+:class:`relay.motion.Performer`), so the steady-state cost is a few microseconds per
+frame. The source never ends by itself.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ from relay.skeleton import SkeletonVariant
 from relay.sources.base import IngestSink, Source, Wire
 
 DEFAULT_URL = "sim://?bones=59&rate=120&motion=walk&avatars=1"
-MAX_LAG = 0.25
+MAX_LAG = 2.0
 """Seconds behind schedule after which missed ticks are skipped."""
 MAX_RATE = 1000.0
 MAX_AVATARS = 64

@@ -55,8 +55,12 @@ async def test_rate_is_kept_over_seconds_with_avatars_interleaved() -> None:
     a0 = [(f, t) for f, _, t, _ in sink.got if f.avatar == 0]
     span = a0[-1][1] - a0[0][1]
     assert span >= 3.0
-    rate = (len(a0) - 1) / span
-    assert abs(rate / 120 - 1) < 0.01, rate
+    # frames counted against their publish times: the least-squares slope, so that one
+    # late wake-up of a busy machine at either end does not decide the answer
+    slope = np.polyfit(np.arange(len(a0)), [t for _, t in a0], 1)[0]
+    assert abs(1 / slope / 120 - 1) < 0.01, 1 / slope
+    # and the plain count over the span, with room for a late first or last frame
+    assert abs((len(a0) - 1) / span / 120 - 1) < 0.03
     assert [f.frame_index for f, _ in a0] == list(range(len(a0)))
     # distinct avatars are different performers (phases round the circle)
     first = [f for f, *_ in sink.got[:3]]
