@@ -54,14 +54,20 @@ def _garbage(rng: np.random.Generator, size: int) -> bytes:
     return rng.integers(0, 0xFF, size=size, dtype=np.uint8).tobytes()  # no 0xFF bytes
 
 
-def _time(fn: Callable[[], int], repeats: int) -> tuple[float, int]:
-    rates = []
+def _time(fn: Callable[[], int], repeats: int) -> tuple[float, float, int]:
+    """Median frames per second over ``repeats`` runs: by wall clock and by this
+    process's CPU time (the machine is shared; CPU time leaves out time spent waiting
+    for a core)."""
+    wall = []
+    cpu = []
     count = 0
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         count = fn()
-        rates.append(count / (time.perf_counter() - t0))
-    return statistics.median(rates), count
+        c1, t1 = time.process_time(), time.perf_counter()
+        wall.append(count / (t1 - t0))
+        cpu.append(count / max(c1 - c0, 1e-9))
+    return statistics.median(wall), statistics.median(cpu), count
 
 
 def _decode(
@@ -98,7 +104,7 @@ def run(quick: bool = False) -> list[dict[str, object]]:
     rows: list[dict[str, object]] = []
 
     def row(name: str, fn: Callable[[], int], expect: int) -> None:
-        rate, count = _time(fn, repeats)
+        rate, cpu_rate, count = _time(fn, repeats)
         if count != expect:
             raise AssertionError(f"{name}: {count} frames, expected {expect}")
         target = TARGETS.get(name)
@@ -107,6 +113,7 @@ def run(quick: bool = False) -> list[dict[str, object]]:
                 "benchmark": name,
                 "frames": count,
                 "fps_median": round(rate),
+                "fps_cpu_median": round(cpu_rate),
                 "us_per_frame": round(1e6 / rate, 2),
                 "target_fps": target,
                 "meets_target": None if target is None else rate >= target,
@@ -136,15 +143,19 @@ def run(quick: bool = False) -> list[dict[str, object]]:
 def main() -> None:
     quick = "--quick" in sys.argv[1:]
     rows = run(quick=quick)
-    print(f"{'benchmark':28} {'frames':>7} {'fps (median)':>13} {'us/frame':>9} {'target':>9}")
+    print(
+        f"{'benchmark':28} {'frames':>7} {'fps (wall)':>11} {'fps (cpu)':>10} "
+        f"{'us/frame':>9} {'target':>9}"
+    )
     for r in rows:
         target = r["target_fps"]
         mark = "" if target is None else ("  ok" if r["meets_target"] else "  MISSED")
         t = "-" if target is None else f"{target:,.0f}"
         print(
-            f"{r['benchmark']:28} {r['frames']:>7} {r['fps_median']:>13,} "
-            f"{r['us_per_frame']:>9} {t:>9}{mark}"
+            f"{r['benchmark']:28} {r['frames']:>7} {r['fps_median']:>11,} "
+            f"{r['fps_cpu_median']:>10,} {r['us_per_frame']:>9} {t:>9}{mark}"
         )
+    print(f"medians of {'3' if quick else '7'} repeats; 59-bone frames, {CHUNK}-byte reads")
 
 
 if __name__ == "__main__":
