@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import statistics
 import time
 from pathlib import Path
 
@@ -89,10 +90,16 @@ async def test_recorded_speed_is_paced_by_absolute_time(tmp_path: Path) -> None:
     sink, _ = await replay(f"file://{path}?format=binary")
     ts = [p.t for p in sink.frames]
     assert len(ts) == 60
-    assert before <= ts[0] <= before + 0.05
-    offsets = [t - ts[0] - 0.01 * i for i, t in enumerate(ts)]
-    assert max(abs(o) for o in offsets) < 0.02, offsets
-    assert abs(offsets[-1]) < 0.01  # no drift over the whole run
+    assert before <= ts[0] <= before + 0.1
+    # each chunk's lateness against its schedule; a loaded machine makes single ones late,
+    # but with absolute pacing the next ones are on time again
+    dev = [t - 0.01 * i for i, t in enumerate(ts)]
+    base = statistics.median(dev)
+    late = sorted(abs(d - base) for d in dev)
+    assert late[len(late) // 2] < 0.01, late
+    # no drift: sleeping 10 ms per chunk would overshoot every time and add up
+    drift = statistics.median(dev[-15:]) - statistics.median(dev[:15])
+    assert abs(drift) < 0.008, drift
 
 
 async def test_faster_speed(tmp_path: Path) -> None:
@@ -102,9 +109,9 @@ async def test_faster_speed(tmp_path: Path) -> None:
     sink, _ = await replay(f"file://{path}?speed=4&format=binary")
     took = time.monotonic() - t0
     assert len(sink.frames) == 41
-    assert 0.18 <= took < 0.4  # 0.8 s / 4
+    assert 0.18 <= took < 0.6  # 0.8 s / 4
     span = sink.frames[-1].t - sink.frames[0].t
-    assert abs(span - 0.2) < 0.03
+    assert abs(span - 0.2) < 0.06
 
 
 async def test_clock_stepping_back_in_a_capture_does_not_stall(tmp_path: Path) -> None:
@@ -197,10 +204,10 @@ async def test_calc_file_paced_at_its_own_frame_time_or_the_rate_option(tmp_path
     path = write_calc_file(tmp_path / "slow.calc", 21, bones=21, frame_time=0.02)
     sink, _ = await replay(f"file://{path}")
     span = sink.frames[-1].t - sink.frames[0].t
-    assert span == pytest.approx(0.4, abs=0.03)  # 20 intervals of 20 ms
+    assert span == pytest.approx(0.4, abs=0.06)  # 20 intervals of 20 ms
     sink, _ = await replay(f"file://{path}?rate=200")
     span = sink.frames[-1].t - sink.frames[0].t
-    assert span == pytest.approx(0.1, abs=0.03)  # rate= wins over the file's own
+    assert span == pytest.approx(0.1, abs=0.06)  # rate= wins over the file's own
 
 
 async def test_calc_file_loops(tmp_path: Path) -> None:

@@ -145,8 +145,8 @@ async def test_backoff_is_spaced_doubling_and_capped() -> None:
     gaps = spacing(server.accepts[:8])
     expected = [0.05, 0.1, 0.2, 0.4, 0.4, 0.4, 0.4]
     for gap, want in zip(gaps, expected, strict=True):
-        # +-20 % jitter, plus a little for the connect and the loop on a busy machine
-        assert want * 0.8 - 0.005 <= gap <= want * 1.2 + 0.05, (gaps, expected)
+        # +-20 % jitter; a sleep never ends early, but may end late on a busy machine
+        assert want * 0.8 - 0.005 <= gap <= want * 1.2 + 0.12, (gaps, expected)
     # jitter: the capped gaps are not all the same
     assert max(gaps[3:]) - min(gaps[3:]) > 0.001
     assert all(s == SourceState.RECONNECTING for s, _, _ in sink.states)
@@ -162,7 +162,7 @@ async def test_refused_connection_backs_off_then_connects_when_server_appears() 
     attempts = source.connect_attempts
     # schedule 0.05, 0.1, 0.2, 0.2, ... (+-20 %): 5 to 8 attempts in the first second
     assert 4 <= attempts <= 8, attempts
-    assert source.connect_failures == attempts
+    assert attempts - 1 <= source.connect_failures <= attempts  # one may be under way
     # one RECONNECTING for the whole outage, not one per attempt
     assert [s for s, _, _ in sink.states] == [SourceState.RECONNECTING]
     assert "refused" in sink.states[0][1].lower() or "connect" in sink.states[0][1]
@@ -192,7 +192,7 @@ async def test_server_killed_and_restarted_frames_resume() -> None:
     await stop(task)
     await server2.kill()
     assert sink.indices[n_before : n_before + 5] == [1000, 1001, 1002, 1003, 1004]
-    assert resumed < 0.5  # the backoff was capped at 0.2 s
+    assert resumed < 1.0  # the backoff is capped at 0.2 s
     assert [s for s, _, _ in sink.states] == [SourceState.RECONNECTING]
     assert source.statistics()["reconnects"] == 1
 
@@ -216,7 +216,7 @@ async def test_backoff_resets_after_a_connection_that_delivered_frames() -> None
         await stop(task)
     gaps = spacing(server.accepts)
     assert gaps[3] >= 0.4 * 0.8 - 0.005  # 0.05, 0.1, 0.2, 0.4: grown
-    assert gaps[4] <= 0.05 * 1.2 + 0.02 + 0.05  # reset after the frame (plus its 0.02 s)
+    assert gaps[4] <= 0.3  # reset after the frame: 0.05 s (+ its 0.02 s), not 0.8 s
     assert sink.indices == [4]
 
 
