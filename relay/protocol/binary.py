@@ -203,9 +203,11 @@ class BinaryDecoder:
     quaternion norms of the first frames; ``"after-body"`` or ``"end"`` forces it.
     ``bone_counts``: accepted ``n`` for DataCount ``16 n + 2``. ``extra_layouts``: more
     accepted DataCounts, mapped to their bone count; the floats after the bones and the
-    contacts are kept in ``Frame.extra``. ``max_data_count``: the ceiling on DataCount.
-    ``max_buffer``: hard cap on buffered bytes (input is consumed in pieces so that the
-    working buffer never holds more). ``max_run``: a bad run longer than this is reported
+    contacts are kept in ``Frame.extra``. ``max_data_count``: the ceiling on DataCount
+    (``max_frame_bytes`` sets it as a frame length instead: ``64 + 4 * DataCount``).
+    ``quat_tolerance``: how far ``|q|^2`` may be from 1. ``max_buffer``: hard cap on
+    buffered bytes (input is consumed in pieces so that the working buffer never holds
+    more). ``max_run``: a bad run longer than this is reported
     in pieces of this size, so that a source sending only noise is still visible.
     """
 
@@ -216,12 +218,15 @@ class BinaryDecoder:
         bone_counts: Iterable[int] = (21, 59),
         extra_layouts: Mapping[int, int] | None = None,
         max_data_count: int = DEFAULT_MAX_DATA_COUNT,
+        max_frame_bytes: int | None = None,
         max_buffer: int = DEFAULT_MAX_BUFFER,
         quat_tolerance: float = DEFAULT_QUAT_TOLERANCE,
         max_run: int = DEFAULT_MAX_RUN,
     ) -> None:
         if contacts not in ("auto", "after-body", "end"):
             raise ValueError(f"contacts must be auto, after-body or end, not {contacts!r}")
+        if max_frame_bytes is not None:  # the same ceiling, as a binary frame's length
+            max_data_count = min(max_data_count, (max_frame_bytes - 64) // 4)
         if not quat_tolerance > 0:
             raise ValueError("quat_tolerance must be > 0")
         layouts: dict[int, _Layout] = {}

@@ -172,12 +172,15 @@ class TextDecoder:
         bone_counts: Iterable[int] = (21, 59),
         extra_layouts: Mapping[int, int] | None = None,
         max_data_count: int = DEFAULT_MAX_DATA_COUNT,
+        max_frame_bytes: int | None = None,
         max_buffer: int = DEFAULT_MAX_BUFFER,
         quat_tolerance: float = DEFAULT_QUAT_TOLERANCE,
         max_run: int = DEFAULT_MAX_RUN,
     ) -> None:
         if contacts not in ("auto", "after-body", "end"):
             raise ValueError(f"contacts must be auto, after-body or end, not {contacts!r}")
+        if max_frame_bytes is not None:  # the same ceiling, as a binary frame's length
+            max_data_count = min(max_data_count, (max_frame_bytes - 64) // 4)
         if not quat_tolerance > 0:
             raise ValueError("quat_tolerance must be > 0")
         layouts: dict[int, int] = {16 * n + 2: n for n in bone_counts if n >= 1}

@@ -399,3 +399,17 @@ def test_a_frame_is_emitted_by_the_call_that_completes_it() -> None:
     got.extend(e.raw for e in frames(dec.events_received()))
     assert got == raws
     assert immediate >= 295
+
+
+def test_max_frame_bytes_is_the_ceiling_as_a_length() -> None:
+    rng = np.random.default_rng(23)
+    raw59 = build_binary(make_spec(rng, 59))
+    raw21 = build_binary(make_spec(rng, 21))
+    with pytest.raises(ValueError, match="max_data_count"):
+        BinaryDecoder(max_frame_bytes=len(raw59) - 1)
+    dec = lambda: BinaryDecoder(bone_counts=(21,), max_frame_bytes=len(raw21))  # noqa: E731
+    events, _ = feed_all(dec, raw59 + raw21, bytewise=False)
+    assert describe(events) == [
+        ("discard", len(raw59), "bad-count"),
+        ("frame", raw21, "after-body"),
+    ]
