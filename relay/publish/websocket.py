@@ -48,6 +48,7 @@ from websockets.protocol import OPEN
 from relay import formats
 from relay.hub import Hub, Subscriber
 from relay.publish.http import DEFAULT_STATIC, HttpRoutes, json_reply
+from relay.publish.tcp import set_send_buffer
 from relay.security import AccessPolicy, Refusal, Ticket
 from relay.subscription import Subscription, SubscriptionError
 
@@ -156,13 +157,17 @@ class WebSocketPublisher:
         close_timeout: float = 2.0,
         status_extra: Callable[[], dict[str, object]] | None = None,
         clock: Callable[[], float] = time.time,
+        send_buffer: int | None = None,
     ) -> None:
+        """``write_limit``: bytes a connection's transport may hold before it misses
+        frames; ``send_buffer``: SO_SNDBUF per connection (None: kernel autotuning)."""
         self.hub = hub
         self.host = host
         self.port = port
         self.policy = policy or AccessPolicy()
         self.ssl = ssl
         self.write_limit = write_limit
+        self.send_buffer = send_buffer
         self.ping_interval = ping_interval
         self.close_timeout = close_timeout
         self.clock = clock
@@ -277,6 +282,7 @@ class WebSocketPublisher:
             return
         sub, ticket = pending
         peer = ":".join(str(p) for p in (conn.remote_address or ())[:2])
+        set_send_buffer(conn.transport, self.send_buffer)
         sink = WebSocketSink(conn, self.write_limit, peer)
         handle: Subscriber | None = None
         self.connections += 1

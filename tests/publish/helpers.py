@@ -15,8 +15,10 @@ from websockets.exceptions import ConnectionClosed
 from relay.hub import Hub
 from relay.model import Frame
 from relay.protocol.binary import encode_frame
+from relay.publish.tcp import TcpPublisher
 from relay.publish.websocket import WebSocketPublisher
 from relay.ring import Ring
+from relay.security import AccessPolicy
 from relay.sources.base import IngestSink, Source, SourceState
 
 
@@ -81,6 +83,7 @@ class Relay:
     hub: Hub
     source: ScriptedSource
     ws: WebSocketPublisher
+    tcp: list[TcpPublisher] = field(default_factory=list)
     tasks: list[asyncio.Task[None]] = field(default_factory=list)
 
     def url(self, query: str = "") -> str:
@@ -99,6 +102,10 @@ async def running_relay(
     stall_after: float = 2.0,
     stale_after: float | None = 0.3,
     avatars: int = 1,
+    tcp: tuple[str | None, ...] = (),
+    tcp_write_limit: int = 256 * 1024,
+    tcp_send_buffer: int | None = None,
+    policy: AccessPolicy | None = None,
     **ws_options: object,
 ) -> AsyncIterator[Relay]:
     hub = Hub(
@@ -109,9 +116,21 @@ async def running_relay(
     )
     source = ScriptedSource(rate=rate, avatars=avatars)
     hub.attach_source(source)
-    ws = WebSocketPublisher(hub, "127.0.0.1", 0, **ws_options)  # type: ignore[arg-type]
+    ws = WebSocketPublisher(hub, "127.0.0.1", 0, policy=policy, **ws_options)  # type: ignore[arg-type]
     await ws.start()
     relay = Relay(hub, source, ws)
+    for options in tcp:
+        listener = TcpPublisher(
+            hub,
+            "127.0.0.1",
+            0,
+            options=options,
+            policy=policy,
+            write_limit=tcp_write_limit,
+            send_buffer=tcp_send_buffer,
+        )
+        await listener.start()
+        relay.tcp.append(listener)
     relay.tasks.append(asyncio.create_task(source.run(hub), name="test-source"))
     relay.tasks.append(asyncio.create_task(watchdog(hub), name="test-watchdog"))
     try:
@@ -123,6 +142,8 @@ async def running_relay(
             with contextlib.suppress(asyncio.CancelledError):
                 await task
         hub.set_source_state(SourceState.ENDED, "test over")
+        for listener in relay.tcp:
+            await listener.close()
         await ws.close()
 
 

@@ -1,0 +1,352 @@
+"""TCP publishing (subscriber-api.md section 3): fixed-profile and negotiated listeners.
+
+- **fixed profile** (``options`` given): every client gets the configured stream as soon
+  as it connects, no handshake and no hello. With ``format=binary`` the listener is a
+  drop-in Axis Neuron Calc port: the bytes are the source's frames, back to back,
+  byte-identical.
+- **negotiated** (``options=None``): the client's first line, within
+  ``policy.hello_timeout`` and at most ``policy.max_hello_bytes`` long, holds the options
+  as a query string or a JSON object; the relay answers with the hello object as one
+  JSON line, then the stream. A bad line gets one JSON error line naming the option,
+  then the connection closes.
+
+Framing (``formats.TcpFraming``): json one object per line, msgpack consecutive objects,
+binary and text the Axis Neuron frames back to back. Status messages are sent where the
+format has room for them (json, msgpack).
+
+Each connection is an ``asyncio.Protocol``: the hub writes the shared framed bytes to its
+transport on the live path; flow control (``pause_writing``/``resume_writing``, bound
+``write_limit``) is what ``can_write()`` reports, and ``resume_writing`` is where a
+``sequential`` subscriber that fell behind is caught up from the ring. Nothing waits on a
+subscriber; the stall watchdog aborts a connection stuck past its bound.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import socket
+import ssl as ssl_module
+from collections.abc import Mapping
+
+import orjson
+
+from relay import formats
+from relay.hub import CLOSE_TOO_SLOW, Hub, Subscriber
+from relay.security import AccessPolicy, Refusal, Ticket
+from relay.subscription import Subscription, SubscriptionError
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_WRITE_LIMIT = 256 * 1024
+
+
+def _error_line(message: Mapping[str, object]) -> bytes:
+    return orjson.dumps(message) + b"\n"
+
+
+def set_send_buffer(transport: asyncio.BaseTransport, size: int | None) -> None:
+    """Bound the kernel's send buffer of a client socket (None: leave autotuning on)."""
+    if size is None:
+        return
+    sock = transport.get_extra_info("socket")
+    if sock is not None:
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, size)
+        except OSError:  # pragma: no cover - not a socket we can tune
+            logger.debug("could not set SO_SNDBUF", exc_info=True)
+
+
+class _TcpSubscriber(asyncio.Protocol):
+    """One TCP client: the hub's sink for it, and its handshake when negotiated."""
+
+    framing = formats.TCP
+
+    def __init__(self, listener: TcpPublisher) -> None:
+        self.listener = listener
+        self.hub = listener.hub
+        self.transport: asyncio.Transport | None = None
+        self.peer = ""
+        self.ticket: Ticket | None = None
+        self.handle: Subscriber | None = None
+        self._writable = False
+        self._buffer = bytearray()
+        self._timer: asyncio.TimerHandle | None = None
+        self._again: asyncio.Handle | None = None
+
+    # -- the hub's sink ------------------------------------------------------------------
+
+    def can_write(self) -> bool:
+        return self._writable
+
+    def write(self, data: bytes) -> None:
+        transport = self.transport
+        if transport is not None and not transport.is_closing():
+            transport.write(data)
+
+    def is_gone(self) -> bool:
+        return self.transport is None or self.transport.is_closing()
+
+    def close(self, code: int, reason: str) -> None:
+        transport = self.transport
+        if transport is None:
+            return
+        self._writable = False
+        if code == CLOSE_TOO_SLOW:
+            logger.info("TCP subscriber %s aborted: %s", self.peer, reason)
+            transport.abort()
+        else:
+            transport.close()
+
+    def request_catch_up(self) -> None:
+        """Nothing to do now: ``resume_writing`` catches up when the transport drains."""
+
+    # -- asyncio.Protocol ----------------------------------------------------------------
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        assert isinstance(transport, asyncio.Transport)
+        self.transport = transport
+        peername = transport.get_extra_info("peername")
+        self.peer = ":".join(str(p) for p in peername[:2]) if peername else "?"
+        listener = self.listener
+        limit = listener.write_limit
+        transport.set_write_buffer_limits(high=limit, low=limit // 2)
+        set_send_buffer(transport, listener.send_buffer)
+        try:
+            self.ticket = listener.policy.admit(str(peername[0]) if peername else "")
+        except Refusal as exc:
+            self._refuse({"type": "error", "status": exc.status, "message": exc.reason})
+            return
+        listener.connections += 1
+        listener.clients.add(self)
+        if listener.subscription is not None:
+            self._start(listener.subscription, hello=False)
+        else:
+            self._timer = asyncio.get_running_loop().call_later(
+                listener.policy.hello_timeout, self._hello_timed_out
+            )
+
+    def data_received(self, data: bytes) -> None:
+        if self.handle is not None or self.listener.subscription is not None:
+            return  # clients have nothing more to say: discarded, never buffered
+        if self.transport is None or self.transport.is_closing():
+            return
+        self._buffer += data
+        end = self._buffer.find(b"\n")
+        limit = self.listener.hello_limit
+        if end < 0:
+            if len(self._buffer) > limit:
+                self._count_refusal("hello_size")
+                self._refuse(
+                    {
+                        "type": "error",
+                        "option": "hello",
+                        "message": f"the options line is longer than {limit} bytes",
+                    }
+                )
+            return
+        if end > limit:
+            self._count_refusal("hello_size")
+            self._refuse(
+                {
+                    "type": "error",
+                    "option": "hello",
+                    "message": f"the options line is longer than {limit} bytes",
+                }
+            )
+            return
+        line = bytes(self._buffer[:end]).strip()
+        self._buffer.clear()
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+        self._negotiate(line)
+
+    def pause_writing(self) -> None:
+        self._writable = False
+
+    def resume_writing(self) -> None:
+        self._writable = self.handle is not None
+        self._catch_up()
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._writable = False
+        for handle in (self._timer, self._again):
+            if handle is not None:
+                handle.cancel()
+        if self.handle is not None:
+            self.hub.unsubscribe(self.handle)
+            self.handle = None
+        if self.ticket is not None:
+            self.ticket.release()
+            self.ticket = None
+            self.listener.connections -= 1
+        self.listener.clients.discard(self)
+        self.transport = None
+
+    # -- handshake -----------------------------------------------------------------------
+
+    def _negotiate(self, line: bytes) -> None:
+        try:
+            options: str | Mapping[str, object]
+            if line.startswith(b"{"):
+                try:
+                    parsed = orjson.loads(line)
+                except orjson.JSONDecodeError as exc:
+                    raise SubscriptionError(
+                        "hello",
+                        line[:80].decode("utf-8", "replace"),
+                        f"a query string or a JSON object ({exc})",
+                    ) from None
+                if not isinstance(parsed, dict):
+                    raise SubscriptionError("hello", "", "a query string or a JSON object")
+                options = parsed
+            else:
+                options = line.decode("utf-8")
+            sub = self.hub.parse(options, "tcp")
+        except UnicodeDecodeError:
+            self._refuse({"type": "error", "option": "hello", "message": "not UTF-8"})
+            return
+        except SubscriptionError as exc:
+            logger.info("refused a TCP subscriber %s: %s", self.peer, exc)
+            self._refuse(exc.to_dict())
+            return
+        self._start(sub, hello=True)
+
+    def _start(self, sub: Subscription, *, hello: bool) -> None:
+        try:
+            self.listener.policy.check_token(sub.token)
+        except Refusal as exc:
+            self._refuse({"type": "error", "status": exc.status, "message": exc.reason})
+            return
+        if hello:
+            self.write(
+                orjson.dumps(self.hub.hello(sub), option=orjson.OPT_SERIALIZE_NUMPY) + b"\n"
+            )
+        self._writable = True
+        self.handle = self.hub.subscribe(sub, self)
+
+    def _hello_timed_out(self) -> None:
+        self._timer = None
+        self._count_refusal("hello_timeout")
+        timeout = self.listener.policy.hello_timeout
+        self._refuse(
+            {
+                "type": "error",
+                "option": "hello",
+                "message": f"no options line within {timeout:g} s",
+            }
+        )
+
+    def _count_refusal(self, kind: str) -> None:
+        refuse = getattr(self.listener.policy, "refuse", None)
+        if refuse is not None:
+            refuse(kind)
+
+    def _refuse(self, message: Mapping[str, object]) -> None:
+        """One JSON error line, then close (after the line is flushed)."""
+        self.listener.refused += 1
+        transport = self.transport
+        if transport is None or transport.is_closing():
+            return
+        transport.write(_error_line(message))
+        transport.close()
+
+    # -- sequential catch-up -------------------------------------------------------------
+
+    def _catch_up(self) -> None:
+        self._again = None
+        handle = self.handle
+        if handle is None or handle.state != "catching-up" or not self._writable:
+            return
+        if not self.hub.catch_up(handle) and self._writable:
+            # the batch limit, not the transport, stopped it: go on after other work
+            self._again = asyncio.get_running_loop().call_soon(self._catch_up)
+
+
+class TcpPublisher:
+    """One TCP listener: fixed profile (``options`` given) or negotiated (None)."""
+
+    def __init__(
+        self,
+        hub: Hub,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        *,
+        options: str | Mapping[str, object] | None = None,
+        policy: AccessPolicy | None = None,
+        ssl: ssl_module.SSLContext | None = None,
+        write_limit: int = DEFAULT_WRITE_LIMIT,
+        send_buffer: int | None = None,
+    ) -> None:
+        """Raises SubscriptionError when a fixed profile's ``options`` are bad.
+
+        ``write_limit``: bytes a client's transport may hold before it misses frames;
+        ``send_buffer``: SO_SNDBUF for each client socket (None: the kernel's autotuning,
+        which on Linux lets a slow client hold up to ``tcp_wmem`` max, 4 MiB, of frames
+        before the relay sees any back-pressure)."""
+        self.hub = hub
+        self.host = host
+        self.port = port
+        self.policy = policy or AccessPolicy()
+        self.ssl = ssl
+        self.write_limit = write_limit
+        self.send_buffer = send_buffer
+        self.options = options
+        self.subscription: Subscription | None = (
+            hub.parse(options, "tcp") if options is not None else None
+        )
+        self.hello_limit = int(
+            getattr(self.policy, "max_hello_bytes", None) or self.policy.max_message_bytes
+        )
+        self._server: asyncio.Server | None = None
+        self.clients: set[_TcpSubscriber] = set()
+        self.connections = 0
+        self.refused = 0
+
+    @property
+    def kind(self) -> str:
+        return "fixed" if self.subscription is not None else "negotiated"
+
+    @property
+    def url(self) -> str:
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        url = f"tcp://{host}:{self.port}"
+        if isinstance(self.options, str) and self.options:
+            url += "?" + self.options.lstrip("?")
+        return url
+
+    async def start(self) -> None:
+        loop = asyncio.get_running_loop()
+        self._server = await loop.create_server(
+            lambda: _TcpSubscriber(self), self.host, self.port, ssl=self.ssl
+        )
+        self.port = int(self._server.sockets[0].getsockname()[1])
+        logger.info("TCP %s listener on %s", self.kind, self.url)
+
+    async def serve_forever(self) -> None:
+        if self._server is None:
+            await self.start()
+        assert self._server is not None
+        try:
+            await self._server.serve_forever()
+        finally:
+            await self.close()
+
+    async def close(self) -> None:
+        """Stop accepting and close every client (after what is buffered is sent)."""
+        server = self._server
+        if server is not None:
+            server.close()
+        for client in list(self.clients):
+            client.close(1001, "relay shutting down")
+        if server is not None:
+            await server.wait_closed()
+
+    def statistics(self) -> dict[str, object]:
+        return {
+            "url": self.url,
+            "kind": self.kind,
+            "connections": self.connections,
+            "refused": self.refused,
+        }
