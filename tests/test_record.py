@@ -216,3 +216,31 @@ async def test_unwritable_out(tmp_path: Path) -> None:
         "--source", "tcp://127.0.0.1:7003", "--out", str(tmp_path / "no" / "such" / "x.cap")
     )
     assert code == 2 and "--out" in err
+
+
+async def test_more_udp_senders_are_not_breaks_in_the_capture() -> None:
+    import io
+
+    from relay.record import record
+    from relay.sources.udp import UdpSource
+
+    source = source_from_url("udp://127.0.0.1:0?format=binary")
+    assert isinstance(source, UdpSource)
+    out = io.BytesIO()
+    job = asyncio.create_task(record(source, out, duration=5, frames=6))
+    async with asyncio.timeout(5):
+        while source.bound is None:  # noqa: ASYNC110 - the source has no event for it
+            await asyncio.sleep(0.01)
+    with (
+        socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as a,
+        socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as b,
+    ):
+        for i in range(3):
+            a.sendto(frame_bytes(i), source.bound)
+            b.sendto(frame_bytes(100 + i), source.bound)
+            await asyncio.sleep(0.005)
+        rec = await asyncio.wait_for(job, 5)
+    assert rec.frames == 6
+    _, records = read_capture(out.getvalue())
+    assert not any(r.is_break for r in records)
+    assert len(records) == 6

@@ -219,12 +219,15 @@ class StreamSource(Source):
         self.streams = 0
         self._decoder: Decoder | None = None
 
-    def new_feeder(self, sink: IngestSink) -> StreamFeeder:
-        """A fresh decoder for a new byte stream (each connection starts clean)."""
+    def new_feeder(self, sink: IngestSink, *, restart: bool = True) -> StreamFeeder:
+        """A fresh decoder for a new byte stream (each connection starts clean).
+
+        ``restart``: the stream replaces the previous one (a reconnect), which the chunk
+        listener hears as a break; a UDP source's further senders are not restarts."""
         decoder = make_decoder(self.format, self.contacts)
         self._decoder = decoder
         self.streams += 1
-        if self.chunk_listener is not None and self.streams > 1:
+        if self.chunk_listener is not None and restart and self.streams > 1:
             self.chunk_listener(b"", time.time())
         return StreamFeeder(sink, decoder, self.counters, self.chunk_listener)
 

@@ -7,6 +7,10 @@ address; at most ``max_senders`` decoders are kept and the one heard from least 
 is dropped (and counted) to make room. A datagram of garbage costs only its own bytes: the
 decoder re-synchronises at the next valid header.
 
+``relay record`` writes every datagram as one record; the capture keeps no sender
+address, so a replay decodes the datagrams of several senders as one stream (record one
+sender at a time where their frames are split across datagrams).
+
 Binding is retried with backoff (the port may still be held by a previous process), and
 ``RECONNECTING`` is reported while it fails.
 """
@@ -57,7 +61,7 @@ class _Receiver(asyncio.DatagramProtocol):
                     gone.eof(t)  # a frame it left half-sent is counted as discarded
                     src.senders_evicted += 1
                     log.warning("udp source %s: too many senders, forgetting %s", src.url, old)
-                feeder = self.feeders[addr] = src.new_feeder(self.sink)
+                feeder = self.feeders[addr] = src.new_feeder(self.sink, restart=False)
                 src.senders_seen += 1
                 log.info("udp source %s: datagrams from %s", src.url, addr)
             else:
