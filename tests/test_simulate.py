@@ -15,9 +15,11 @@ from typing import Any
 import numpy as np
 import pytest
 
+from relay.cli import build_parser
 from relay.model import Tokens
 from relay.protocol.binary import BinaryDecoder
 from relay.protocol.events import BytesDiscarded, FrameReceived
+from relay.protocol.text import TextDecoder
 
 STARTUP = 30.0
 
@@ -52,10 +54,7 @@ async def simulate(*args: str) -> AsyncIterator[tuple[asyncio.subprocess.Process
 
 
 def _decoder(fmt: str) -> Any:
-    if fmt == "text":
-        text = pytest.importorskip("relay.protocol.text")
-        return text.TextDecoder()
-    return BinaryDecoder()
+    return TextDecoder() if fmt == "text" else BinaryDecoder()
 
 
 async def receive(
@@ -113,7 +112,6 @@ def measured_rate(frames: list[tuple[Any, float]], avatar: int = 0) -> tuple[flo
 async def test_frames_decode_in_every_option(
     fmt: str, tokens: str, contacts: str, bones: int, avatars: int
 ) -> None:
-    _decoder(fmt)  # skip text until its codec lands
     args = ["--listen", "127.0.0.1:0", "--format", fmt, "--tokens", tokens]
     args += ["--contacts", contacts, "--bones", str(bones), "--avatars", str(avatars)]
     async with simulate(*args, "--rate", "60", "--duration", "1.5") as (proc, port):
@@ -234,16 +232,46 @@ async def test_udp_and_tcp_together() -> None:
         (["--tokens", "eeff"], "--tokens"),
     ],
 )
-async def test_bad_options_are_refused(args: list[str], word: str) -> None:
+def test_bad_options_are_refused(
+    args: list[str], word: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as exc:
+        build_parser().parse_args(["simulate", *args])
+    assert exc.value.code == 2
+    assert word in capsys.readouterr().err
+
+
+async def test_a_bad_option_exits_2_from_the_command_line() -> None:
     proc = await asyncio.create_subprocess_exec(
         sys.executable,
         "-m",
         "relay",
         "simulate",
-        *args,
+        "--rate",
+        "0",
         stdout=asyncio.subprocess.PIPE,
         stderr=asyncio.subprocess.PIPE,
     )
-    _, err = await asyncio.wait_for(proc.communicate(), STARTUP)
-    assert proc.returncode == 2
-    assert word in err.decode()
+    out, err = await asyncio.wait_for(proc.communicate(), STARTUP)
+    assert proc.returncode == 2 and b"--rate" in err and out == b""
+
+
+async def test_a_port_in_use_is_an_error_not_a_traceback() -> None:
+    server = await asyncio.start_server(lambda r, w: None, "127.0.0.1", 0)
+    port = server.sockets[0].getsockname()[1]
+    try:
+        proc = await asyncio.create_subprocess_exec(
+            sys.executable,
+            "-m",
+            "relay",
+            "simulate",
+            "--listen",
+            f"127.0.0.1:{port}",
+            stdout=asyncio.subprocess.PIPE,
+            stderr=asyncio.subprocess.PIPE,
+        )
+        _, err = await asyncio.wait_for(proc.communicate(), STARTUP)
+    finally:
+        server.close()
+    assert proc.returncode == 1
+    assert b"Traceback" not in err and b"relay simulate:" in err

@@ -92,11 +92,9 @@ def make_encoder(wire: Wire) -> Callable[[Frame], bytes]:
     """The encoder for a wire form (the text codec is imported only when used)."""
     if wire == "binary":
         return encode_frame
-    import importlib
+    from relay.protocol.text import encode_text
 
-    # the text codec is written alongside; imported by name until it lands
-    encode: Callable[[Frame], bytes] = importlib.import_module("relay.protocol.text").encode_text
-    return encode
+    return encode_text
 
 
 class SimSource(Source):

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-from typing import Any
 
 import numpy as np
 import pytest
@@ -13,6 +12,7 @@ from relay.coords import Export
 from relay.model import Frame, Tokens
 from relay.protocol.binary import BinaryDecoder, encode_frame
 from relay.protocol.events import FrameReceived
+from relay.protocol.text import TextDecoder, encode_text
 from relay.sources.base import SourceState
 from relay.sources.factory import source_from_url
 from relay.sources.sim import SimSource
@@ -86,13 +86,12 @@ async def test_published_frames_are_their_raw_bytes() -> None:
 
 
 async def test_text_format_publishes_text() -> None:
-    text: Any = pytest.importorskip("relay.protocol.text")
     source = SimSource("sim://?bones=59&rate=100&format=text&avatars=2")
     sink = await run_for(source, 0.3)
     assert sink.got and all(w == "text" for *_, w in sink.got)
-    decoder = text.TextDecoder()
+    decoder = TextDecoder()
     for frame, raw, _, _ in sink.got:
-        assert raw == text.encode_text(frame)
+        assert raw == encode_text(frame)
         decoder.receive_data(raw)
     frames = [e.frame for e in decoder.events_received() if isinstance(e, FrameReceived)]
     assert [f.name for f in frames[:4]] == ["Avatar00", "Avatar01"] * 2
