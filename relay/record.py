@@ -165,7 +165,6 @@ def run(args: argparse.Namespace) -> int:
     if not args.quiet:
         print(f"relay record: {source.url} -> {path} (Ctrl-C to stop)", file=sys.stderr)
     t0 = time.monotonic()
-    rec: _Recorder | None = None
     try:
         with out:
             rec = asyncio.run(
