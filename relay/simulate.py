@@ -123,7 +123,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         type=_datagram,
         default=None,
         metavar="BYTES",
-        help="split frames into datagrams of at most BYTES (Axis Neuron on macOS: 1024)",
+        help="split each frame like Axis Neuron on macOS: a datagram of its first BYTES"
+        " bytes, then one with the rest (1024 on macOS)",
     )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--heading", type=float, default=0.0, metavar="DEG")
@@ -227,7 +228,7 @@ async def _main(args: argparse.Namespace) -> int:
     if args.udp is not None:
         udp, _ = await loop.create_datagram_endpoint(lambda: udp_protocol, remote_addr=args.udp)
         lines.append(f"sending udp to {args.udp[0]}:{args.udp[1]}")
-    chunk = args.max_datagram or MAX_UDP
+    first = args.max_datagram or MAX_UDP
     print(
         "\n".join(lines)
         + f"\n  ({args.format}, {args.bones} bones, {args.rate:g} Hz, {args.motion},"
@@ -263,8 +264,8 @@ async def _main(args: argparse.Namespace) -> int:
             raw = encode(performer.frame(k))
             server.write(raw)
             if udp is not None:
-                for i in range(0, len(raw), chunk):
-                    udp.sendto(raw[i : i + chunk])
+                for piece in split_datagrams(raw, first):
+                    udp.sendto(piece)
             frames += 1
         k += 1
 
@@ -286,6 +287,15 @@ async def _main(args: argparse.Namespace) -> int:
         flush=True,
     )
     return 0
+
+
+def split_datagrams(raw: bytes, first: int) -> list[bytes]:
+    """A frame's datagrams: its first ``first`` bytes, then the rest (in pieces of at
+    most 65507 bytes, the largest UDP payload)."""
+    out = [raw[:first]]
+    for i in range(first, len(raw), MAX_UDP):
+        out.append(raw[i : i + MAX_UDP])
+    return out
 
 
 def _placement(text: str) -> ContactPlacement:

@@ -187,18 +187,23 @@ async def test_udp_datagrams_split_like_axis_neuron_on_macos(fmt: str) -> None:
     port = transport.get_extra_info("sockname")[1]
     try:
         args = ["--udp", f"127.0.0.1:{port}", "--max-datagram", "1024", "--format", fmt]
-        async with simulate(*args, "--rate", "60", "--duration", "1.5") as (proc, _):
+        # 30 Hz for 1.5 s fits in a default socket buffer even if this process stalls
+        args += ["--bones", "59" if fmt == "binary" else "21"]
+        async with simulate(*args, "--rate", "30", "--duration", "1.5") as (proc, _):
             assert await proc.wait() == 0
         await asyncio.sleep(0.1)
     finally:
         transport.close()
     sizes = [len(d) for d in proto.got]
-    assert max(sizes) == 1024 and min(sizes) < 1024
+    # like Axis Neuron on macOS: 1024 bytes, then the rest of the frame
+    assert sizes[0::2] == [1024] * (len(sizes) // 2 + len(sizes) % 2)
+    if fmt == "binary":
+        assert set(sizes[1::2]) == {64 + 4 * 946 - 1024}
     for d in proto.got:
         decoder.receive_data(d)
     frames = [e.frame for e in decoder.events_received() if isinstance(e, FrameReceived)]
-    assert len(frames) >= 60
-    assert len(proto.got) > 2 * len(frames)  # each frame took several datagrams
+    assert len(frames) >= 40
+    assert len(proto.got) == 2 * len(frames)  # each frame took two datagrams
     idx = [f.frame_index for f in frames]
     assert idx == list(range(idx[0], idx[0] + len(idx)))
 
