@@ -212,6 +212,9 @@ async def _main(args: argparse.Namespace) -> int:
         tokens=TOKENS[args.tokens],
         contacts=_placement(args.contacts),
     )
+    # the avatars share one loop: compute it before serving, so the stream is even from
+    # the first frame (about a quarter of a second of CPU for a 59-bone walk)
+    performers[0].precompute()
     encode = make_encoder("text" if args.format == "text" else "binary")
     listen = args.listen
     if listen is None and args.udp is None:

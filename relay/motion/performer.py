@@ -24,6 +24,7 @@ Optional noise (``noise`` > 0) adds seeded Gaussian noise of ``noise`` times
 
 from __future__ import annotations
 
+import copy
 from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Literal
@@ -35,7 +36,7 @@ from relay.coords import Export
 from relay.model import ContactPlacement, Frame, Tokens
 from relay.motion.idle import Idle
 from relay.motion.rig import Rig, bvh_to_global, get_rig
-from relay.motion.rotations import matrix_to_quat, transpose, vee
+from relay.motion.rotations import Array, matrix_to_quat, transpose, vee
 from relay.motion.walk import ANKLE_HEIGHT, Walk, WalkParams
 
 Motion = Literal["walk", "idle"]
@@ -125,7 +126,11 @@ class Performer:
         self.period = self.motion.period
         """Loop period (s): the frame at ``t + period`` equals the frame at ``t``."""
         self.loop_frames = round(self.period * rate) if rate else None
-        self._shift = (phase % 1.0) * self.period
+        # with a rate the phase is a whole number of frames, so frame(k) = frame_at(k/rate)
+        self._frame_shift = round((phase % 1.0) * self.loop_frames) if self.loop_frames else 0
+        self._shift = (
+            self._frame_shift / rate if rate and self.loop_frames else (phase % 1.0) * self.period
+        )
         self._m = bvh_to_global(heading_deg)
         self._bone0 = self._m @ self.rig.bone_frames  # (n, 3, 3)
         self._mount = self.rig.sensor_mounts
@@ -144,9 +149,40 @@ class Performer:
 
     # -- computing -------------------------------------------------------------------
 
+    def with_avatar(
+        self,
+        avatar: int,
+        *,
+        name: str | None = None,
+        phase: float = 0.0,
+        offset: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    ) -> Performer:
+        """Another avatar doing the same motion ``phase`` of a loop later (or earlier)
+        and ``offset`` away, sharing this performer's computed frames: N avatars cost the
+        computation of one. Its noise is its own."""
+        clone = copy.copy(self)
+        clone.avatar = avatar
+        clone.name = name if name is not None else f"Avatar{avatar:02d}"
+        clone._offset = self._offset + np.array(offset, dtype=np.float64)
+        total = (self._shift / self.period + phase) % 1.0
+        clone._frame_shift = round(total * self.loop_frames) if self.loop_frames else 0
+        clone._shift = (
+            clone._frame_shift / self.rate
+            if self.rate and self.loop_frames
+            else total * self.period
+        )
+        clone._noise_block = None
+        clone._count = 0
+        return clone
+
     def sample(self, times: NDArray[np.float64] | list[float]) -> Sample:
         """Every Calc quantity at ``times`` (s), without noise, in float64."""
-        t = np.asarray(times, dtype=np.float64).reshape(-1) + self._shift
+        return self._sample(times, self._shift, self._offset)
+
+    def _sample(
+        self, times: NDArray[np.float64] | list[float], shift: float, offset: Array
+    ) -> Sample:
+        t = np.asarray(times, dtype=np.float64).reshape(-1) + shift
         tt = (t[:, None] + _OFFSETS).reshape(-1)
         root, local = self.motion.pose(tt)
         pos, rot = self.rig.forward(root, local)
@@ -154,7 +190,7 @@ class Performer:
         pos = pos.reshape(count, 5, n, 3)
         rot = rot.reshape(count, 5, n, 3, 3)
         m = self._m
-        p = pos[:, 2] @ m.T + self._offset
+        p = pos[:, 2] @ m.T + offset
         v = np.einsum("s,tsnj->tnj", _W1, pos) / STENCIL @ m.T
         a = np.einsum("s,tsnj->tnj", _W2, pos) / STENCIL**2 @ m.T
         r = rot[:, 2]
@@ -187,7 +223,7 @@ class Performer:
         data[..., 6:10] = matrix_to_quat(q_rot)
         data[..., 10:13] = f
         data[..., 13:16] = omega
-        height = self._offset[2] - p[:, self._feet, 2] - ANKLE_HEIGHT
+        height = offset[2] - p[:, self._feet, 2] - ANKLE_HEIGHT
         speed = np.linalg.norm(v[:, self._feet, :], axis=-1)
         contacts = ((height < CONTACT_HEIGHT) & (speed < CONTACT_SPEED)).astype(np.float64)
         return Sample(data=data, contacts=contacts)
@@ -235,13 +271,24 @@ class Performer:
         loops: each frame of the loop is computed once, in blocks of :data:`BLOCK`."""
         if self.rate is None or self.loop_frames is None:
             raise ValueError("Performer.frame needs a rate")
-        key = index % self.loop_frames
+        key = (index + self._frame_shift) % self.loop_frames
         block = key // BLOCK
+        data, contacts = self._block(block)
+        i = key - block * BLOCK
+        frame_data = data[i]
+        if self._offset.any():
+            frame_data = frame_data.copy()
+            frame_data[:, 0:3] += self._offset.astype(np.float32)
+        return self._frame(frame_data, (float(contacts[i, 0]), float(contacts[i, 1])), index)
+
+    def _block(self, block: int) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+        """Frames ``block * BLOCK ...`` of the loop at phase 0 and no offset (cached)."""
+        assert self.rate is not None and self.loop_frames is not None
         cached = self._cache.get(block)
         if cached is None:
             first = block * BLOCK
             count = min(BLOCK, self.loop_frames - first)
-            s = self.sample((first + np.arange(count)) / self.rate)
+            s = self._sample((first + np.arange(count)) / self.rate, 0.0, np.zeros(3))
             data = s.data.astype(np.float32)
             contacts = s.contacts.astype(np.float32)
             data.setflags(write=False)
@@ -251,6 +298,15 @@ class Performer:
                 self._cache.popitem(last=False)
         else:
             self._cache.move_to_end(block)
-        data, contacts = cached
-        i = key - block * BLOCK
-        return self._frame(data[i], (float(contacts[i, 0]), float(contacts[i, 1])), index)
+        return cached
+
+    def precompute(self) -> int:
+        """Compute the whole loop now (if it fits the cache); the frames computed."""
+        if self.rate is None or self.loop_frames is None:
+            raise ValueError("Performer.precompute needs a rate")
+        blocks = -(-self.loop_frames // BLOCK)
+        if blocks > self._cache_blocks:
+            return 0
+        for block in range(blocks):
+            self._block(block)
+        return self.loop_frames

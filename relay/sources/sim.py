@@ -242,26 +242,26 @@ def make_performers(
     tokens: Tokens,
     contacts: ContactPlacement,
 ) -> list[Performer]:
-    """One performer per avatar: own name, seed and phase (spread round the walking
-    circle; idle avatars stand in a row)."""
-    out = []
-    for i in range(avatars):
-        east = AVATAR_SPACING * i if motion == "idle" else 0.0
-        out.append(
-            Performer(
-                bones=bones,
-                motion="walk" if motion == "walk" else "idle",
-                seed=seed + i,
-                heading_deg=heading,
-                phase=i / avatars,
-                export=export,
-                avatar=i,
-                name=f"Avatar{i:02d}",
-                rate=rate,
-                noise=noise,
-                offset=(0.0, east, 0.0),
-                tokens=tokens,
-                contacts=contacts,
-            )
+    """One performer per avatar, sharing one computed loop: avatar ``i`` does the same
+    motion ``i / avatars`` of a loop later (spread round the walking circle; idle
+    avatars also stand :data:`AVATAR_SPACING` apart towards the east), with its own name
+    and noise."""
+    base = Performer(
+        bones=bones,
+        motion="walk" if motion == "walk" else "idle",
+        seed=seed,
+        heading_deg=heading,
+        export=export,
+        rate=rate,
+        noise=noise,
+        tokens=tokens,
+        contacts=contacts,
+    )
+    return [
+        base.with_avatar(
+            i,
+            phase=i / avatars,
+            offset=(0.0, AVATAR_SPACING * i if motion == "idle" else 0.0, 0.0),
         )
-    return out
+        for i in range(avatars)
+    ]

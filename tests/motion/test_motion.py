@@ -230,3 +230,23 @@ def test_bvh_parser_reads_the_recording_and_refuses_garbage() -> None:
         )
     with pytest.raises(ValueError, match="HIERARCHY"):
         parse_bvh("not a bvh")
+
+
+def test_cached_frames_and_avatars_share_one_loop() -> None:
+    p = Performer(bones=59, motion="walk", seed=2, rate=120.0, phase=0.25)
+    n = p.loop_frames
+    assert n is not None
+    for k in (0, 7, 100, n + 3):
+        a, b = p.frame(k).data, p.frame_at(k / 120.0, frame_index=k).data
+        np.testing.assert_allclose(a, b, atol=1e-6)
+    other = p.with_avatar(1, phase=0.5, offset=(0.0, 2.0, 0.0))
+    assert (other.avatar, other.name) == (1, "Avatar01")
+    assert other._cache is p._cache  # one computed loop for every avatar
+    half = round(n * 0.5)
+    a, b = other.frame(10).data, p.frame(10 + half).data
+    np.testing.assert_allclose(
+        a[:, 0:3] - b[:, 0:3], np.broadcast_to([0, 2.0, 0], (59, 3)), atol=1e-5
+    )
+    np.testing.assert_array_equal(a[:, 3:], b[:, 3:])
+    np.testing.assert_allclose(other.frame(10).data, other.frame_at(10 / 120.0).data, atol=1e-5)
+    assert p.precompute() == n
