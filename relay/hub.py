@@ -163,8 +163,11 @@ class _Gate:
         if step <= 1.0:
             return True
         cell = math.floor(grid / step + 1e-9)
-        if self._cell.get(avatar) == cell:
+        last = self._cell.get(avatar)
+        if last == cell:
             return False
+        if last is None and cell == math.floor((grid - 1) / step + 1e-9):
+            return False  # a new grid starts on a cell boundary, as every other one does
         self._cell[avatar] = cell
         return True
 
