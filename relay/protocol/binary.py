@@ -593,7 +593,7 @@ class BinaryDecoder:
                     names.clear()
                 name = nf.split(b"\0", 1)[0].decode("utf-8", "replace")
                 names[nf] = name
-            version = (h[4], h[3], h[2], h[1])
+            version = h[4:0:-1]  # (major, minor, revision, build) from bytes 5..2
             extra = raw[extra_at:] if layout.extra else b""
             if fast:
                 frame = new(Frame)
