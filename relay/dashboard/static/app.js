@@ -12,6 +12,9 @@ const page = new URLSearchParams(window.location.search);
 const token = page.get("token");
 // The view's fixed display contract: three.js's own world (X left, Y up, Z forward, m).
 const VIEW_COORDS = page.get("viewcoords") || "gltf";
+// The view draws at most 30 frames a second: it asks for 60 (page option ?viewrate=N,
+// 0 for the source's rate). Decimation keeps the relay's seq, so "in" is still the source's.
+const VIEW_RATE = Number(page.get("viewrate") ?? 60);
 const STALE_AFTER_S = 1.0;
 const WINDOW_S = 2.0;
 
@@ -54,7 +57,9 @@ if (!view.ok) {
 const plot = new TimePlot($("plot"));
 
 function viewQuery() {
-  return withToken(`coords=${encodeURIComponent(VIEW_COORDS)}&fields=position,velocity,contact`);
+  const q = new URLSearchParams({ coords: VIEW_COORDS, fields: "position,velocity,contact" });
+  if (VIEW_RATE > 0) q.set("rate", String(VIEW_RATE));
+  return withToken(q.toString());
 }
 
 const viewSocket = new RelaySocket(viewQuery(), {
@@ -290,7 +295,7 @@ const status = new StatusPoller({ token, sessionHint: () => st.session });
 setInterval(renderGlance, 250);
 setInterval(() => {
   plot.draw(Date.now() / 1000);
-}, 50);
+}, 100);
 renderConnection();
 renderState();
 viewSocket.start();

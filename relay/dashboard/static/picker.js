@@ -49,7 +49,7 @@ export class Picker {
       },
       onRefused: (info) => this._refused(info),
     });
-    setInterval(() => this._render(), 100);
+    setInterval(() => this._render(), 200);
   }
 
   start() {
@@ -134,7 +134,6 @@ export class Picker {
   _hello(hello) {
     this.hello = hello;
     this.subscription = hello.subscription || {};
-    this._setError(null);
     $("contract-json").textContent = JSON.stringify(this.subscription, null, 2);
     if (this.onContract) this.onContract(this.subscription);
     this._renderSummary();
@@ -157,7 +156,14 @@ export class Picker {
       const response = await fetch(http, { cache: "no-store" });
       if (response.status === 400) {
         const text = (await response.text()).trim();
-        this._setError(`the relay refused this subscription: ${text || "400 Bad Request"}`);
+        let message = text || "400 Bad Request";
+        try {
+          const body = JSON.parse(text);
+          if (body && body.message) message = body.message;
+        } catch {
+          // not JSON: show the text as it came
+        }
+        this._setError(`the relay refused this subscription: ${message}`);
         this.socket.stop();
         return;
       }

@@ -2,6 +2,11 @@
 // shown as the source's numbers and a table of every subscriber.
 
 const POLL_MS = 1500;
+// What a person looks for first; anything else the relay adds follows.
+const SOURCE_KEYS = ["kind", "state", "detail", "rate_hz", "last_frame_age_s", "frames_in", "reconnects"];
+const TOTAL_KEYS = ["session", "frames_sent", "frames_dropped"];
+const SUBSCRIBER_KEYS = ["id", "peer", "transport", "format", "options", "state", "sent", "dropped", "bytes", "lag_frames", "lag_s"];
+const HIDDEN_KEYS = ["since"];
 const $ = (id) => document.getElementById(id);
 
 function esc(s) {
@@ -22,6 +27,14 @@ function cell(value) {
       .join(" ");
   }
   return String(value);
+}
+
+function bytes(n) {
+  if (typeof n !== "number") return cell(n);
+  if (n >= 1e9) return `${(n / 1e9).toFixed(2)} GB`;
+  if (n >= 1e6) return `${(n / 1e6).toFixed(1)} MB`;
+  if (n >= 1e3) return `${(n / 1e3).toFixed(1)} kB`;
+  return `${n} B`;
 }
 
 /** The subscriber list wherever the status document keeps it. */
@@ -78,17 +91,21 @@ export class StatusPoller {
   _render() {
     const s = this.last || {};
     const source = s.source && typeof s.source === "object" ? s.source : {};
-    const parts = Object.entries(source).map(
+    const shown = [];
+    for (const key of SOURCE_KEYS) if (key in source) shown.push([key, source[key]]);
+    for (const key of TOTAL_KEYS) if (key in s) shown.push([key, s[key]]);
+    if (shown.length === 0) shown.push(...Object.entries(source));
+    const parts = shown.map(
       ([k, v]) => `<span class="kv"><span class="k">${esc(k)}</span> ${esc(cell(v))}</span>`,
     );
-    if (s.ring && typeof s.ring === "object") {
-      parts.push(`<span class="kv"><span class="k">ring</span> ${esc(cell(s.ring))}</span>`);
-    }
     $("relay-source").innerHTML = parts.join(" ");
     const subs = subscribersOf(s);
     const columns = [];
+    for (const key of SUBSCRIBER_KEYS) if (subs.some((sub) => key in sub)) columns.push(key);
     for (const sub of subs) {
-      for (const key of Object.keys(sub)) if (!columns.includes(key)) columns.push(key);
+      for (const key of Object.keys(sub)) {
+        if (!columns.includes(key) && !HIDDEN_KEYS.includes(key)) columns.push(key);
+      }
     }
     const table = $("subscribers");
     table.querySelector("thead").innerHTML = subs.length
@@ -96,7 +113,7 @@ export class StatusPoller {
       : "";
     table.querySelector("tbody").innerHTML = subs.length
       ? subs
-          .map((sub) => `<tr>${columns.map((c) => `<td>${esc(cell(sub[c]))}</td>`).join("")}</tr>`)
+          .map((sub) => `<tr>${columns.map((c) => `<td>${esc(c === "bytes" ? bytes(sub[c]) : cell(sub[c]))}</td>`).join("")}</tr>`)
           .join("")
       : `<tr><td class="note">no subscribers listed</td></tr>`;
     table.dataset.count = String(subs.length);

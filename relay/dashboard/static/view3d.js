@@ -30,6 +30,9 @@ const CONTACT_COLOUR = 0x2fe07a;
 const AXIS_COLOURS = [0xff4040, 0x40d040, 0x4080ff];
 const HOME_CAMERA = new THREE.Vector3(2.6, 1.7, 3.6);
 const HOME_TARGET = new THREE.Vector3(0, 0.9, 0);
+// Frames drawn per second at most (page option ?fps=N): the page must keep up with the
+// stream even where WebGL runs in software.
+const MAX_FPS = Math.max(1, Math.min(120, Number(new URLSearchParams(window.location.search).get("fps")) || 30));
 
 /** The 3x3 map (rows of the result = three.js axes) from a resolved contract's axes and units. */
 export function displayMatrix(subscription) {
@@ -187,13 +190,15 @@ export class SkeletonView {
     this.ok = false;
     this.error = null;
     try {
-      this.renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
+      // No MSAA: a stick figure does not need it, and software WebGL (a headless browser,
+      // a VM) spends most of its time on it.
+      this.renderer = new THREE.WebGLRenderer({ antialias: false, preserveDrawingBuffer: true });
     } catch (err) {
       this.error = String(err && err.message ? err.message : err);
       return;
     }
     this.ok = true;
-    this.renderer.setPixelRatio(Math.min(window.devicePixelRatio || 1, 2));
+    this.renderer.setPixelRatio(Math.min(window.devicePixelRatio || 1, 1.5));
     container.appendChild(this.renderer.domElement);
     this.scene = new THREE.Scene();
     this.scene.background = new THREE.Color(0x10151d);
@@ -205,6 +210,12 @@ export class SkeletonView {
     this.controls.minDistance = 0.3;
     this.controls.maxDistance = 40;
     this.controls.update();
+    this.dirty = true;
+    this.lastRender = 0;
+    this.renderCount = 0;
+    this.controls.addEventListener("change", () => {
+      this.dirty = true;
+    });
     this.scene.add(new THREE.HemisphereLight(0xdde8ff, 0x223040, 1.6));
     const sun = new THREE.DirectionalLight(0xffffff, 1.4);
     sun.position.set(3, 6, 4);
@@ -212,17 +223,9 @@ export class SkeletonView {
     const grid = new THREE.GridHelper(20, 40, 0x4a5a70, 0x27313f);
     grid.name = "floor-grid";
     this.scene.add(grid);
-    const floor = new THREE.Mesh(
-      new THREE.PlaneGeometry(20, 20),
-      new THREE.MeshBasicMaterial({ color: 0x161d27, side: THREE.DoubleSide }),
-    );
-    floor.name = "floor";
-    floor.rotation.x = -Math.PI / 2;
-    floor.position.y = -0.001;
-    this.scene.add(floor);
     this.shared = {
-      sphere: new THREE.SphereGeometry(0.028, 14, 10),
-      smallSphere: new THREE.SphereGeometry(0.009, 8, 6),
+      sphere: new THREE.SphereGeometry(0.028, 12, 8),
+      smallSphere: new THREE.SphereGeometry(0.009, 6, 4),
     };
     this.axesGroup = new THREE.Group();
     this.axesGroup.name = "frame-axes";
@@ -246,6 +249,7 @@ export class SkeletonView {
     this.renderer.domElement.style.height = `${h}px`;
     this.camera.aspect = w / h;
     this.camera.updateProjectionMatrix();
+    this.dirty = true;
   }
 
   /** A hello on the view's socket: the skeleton and the resolved display contract. */
@@ -295,6 +299,7 @@ export class SkeletonView {
       this.axesGroup.add(label);
       info.push({ axis: "XYZ"[i], word: String(word), direction: d });
     });
+    this.dirty = true;
     this.axesInfo = {
       coords: subscription && subscription.coords,
       handedness: subscription && subscription.handedness,
@@ -314,9 +319,14 @@ export class SkeletonView {
     this.controls.target.copy(target);
     this.camera.position.copy(target).add(HOME_CAMERA.clone().sub(HOME_TARGET));
     this.controls.update();
+    this.dirty = true;
   }
 
   _tick() {
+    // At most MAX_FPS, and only when something moved.
+    const now = performance.now();
+    if (now - this.lastRender < 1000 / MAX_FPS) return;
+    if (!this.paused && this.pending.size) this.dirty = true;
     if (!this.paused) {
       for (const [index, frame] of this.pending) {
         let figure = this.avatars.get(index);
@@ -330,7 +340,11 @@ export class SkeletonView {
       this.pending.clear();
       if (this.follow) this._follow();
     }
-    this.controls.update();
+    this.controls.update(); // damping: fires "change" while the camera still glides
+    if (!this.dirty) return;
+    this.dirty = false;
+    this.lastRender = now;
+    this.renderCount += 1;
     this.renderer.render(this.scene, this.camera);
   }
 
