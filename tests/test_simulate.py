@@ -280,3 +280,31 @@ async def test_a_port_in_use_is_an_error_not_a_traceback() -> None:
         server.close()
     assert proc.returncode == 1
     assert b"Traceback" not in err and b"relay simulate:" in err
+
+
+async def test_a_slow_client_misses_whole_frames_and_the_others_none() -> None:
+    # 500 Hz x 8 avatars (15 MB/s) fills a client's socket and write buffers in well
+    # under a second when it stops reading
+    args = ["--listen", "127.0.0.1:0", "--rate", "500", "--avatars", "8", "--bones", "59"]
+    async with simulate(*args, "--duration", "3") as (proc, port):
+        slow_reader, slow = await asyncio.open_connection("127.0.0.1", port)
+        steady = asyncio.create_task(receive(port))
+        await asyncio.sleep(2.0)
+        decoder = BinaryDecoder()
+        while chunk := await asyncio.wait_for(slow_reader.read(1 << 20), 10):
+            decoder.receive_data(chunk)
+        slow.close()
+        frames, _ = await steady
+        assert await proc.wait() == 0
+        assert proc.stderr is not None
+        summary = (await proc.stderr.read()).decode()
+    events = decoder.events_received()
+    assert not [e for e in events if isinstance(e, BytesDiscarded)]  # frame boundaries
+    slow_idx = [
+        e.frame.frame_index for e in events if isinstance(e, FrameReceived) and e.frame.avatar == 0
+    ]
+    gaps = sum(1 for a, b in zip(slow_idx, slow_idx[1:], strict=False) if b != a + 1)
+    assert slow_idx and gaps > 0, "the slow client missed no frames"
+    idx = [f.frame_index for f, _ in frames if f.avatar == 3]
+    assert idx == list(range(idx[0], idx[0] + len(idx)))
+    assert "0 frames missed" not in summary, summary
