@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import itertools
 import sys
 import time
 from collections.abc import AsyncIterator
@@ -303,7 +304,7 @@ async def test_a_slow_client_misses_whole_frames_and_the_others_none() -> None:
     slow_idx = [
         e.frame.frame_index for e in events if isinstance(e, FrameReceived) and e.frame.avatar == 0
     ]
-    gaps = sum(1 for a, b in zip(slow_idx, slow_idx[1:], strict=False) if b != a + 1)
+    gaps = sum(1 for a, b in itertools.pairwise(slow_idx) if b != a + 1)
     assert slow_idx and gaps > 0, "the slow client missed no frames"
     idx = [f.frame_index for f, _ in frames if f.avatar == 3]
     assert idx == list(range(idx[0], idx[0] + len(idx)))
