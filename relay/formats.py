@@ -22,7 +22,6 @@ so one framed ``bytes`` object is written to every subscriber of the variant.
 
 from __future__ import annotations
 
-import importlib
 import struct
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -34,6 +33,7 @@ import orjson
 from relay.coords import Converted
 from relay.model import FIELDS, Frame
 from relay.protocol.binary import encode_frame
+from relay.protocol.text import encode_text
 from relay.subscription import Variant
 
 _OPT = orjson.OPT_SERIALIZE_NUMPY
@@ -90,10 +90,7 @@ def render(
     if fmt == "text":
         if wire == "text":
             return Payload(raw, text=False)
-        # The codec's text encoder, imported on first use (only text subscribers of a
-        # binary source need it).
-        text_codec = importlib.import_module("relay.protocol.text")
-        return Payload(bytes(text_codec.encode_text(frame)), text=False)
+        return Payload(encode_text(frame), text=False)
     if converted is None:
         raise ValueError(f"format {fmt} needs the converted frame")
     columns = _columns(converted.data, bones, fields)

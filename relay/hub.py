@@ -266,6 +266,8 @@ class Hub:
         self._variant_ids: dict[Variant, int] = {}
         self._contract_ids: dict[Contract, int] = {}
         self._converters: dict[tuple[int, int], Converter] = {}
+        self._ids = itertools.count(1)
+        """Variant and contract ids: never reused, so a stale cache entry never matches."""
         self._subscribers: dict[int, Subscriber] = {}
         self._next_id = 1
         self._meters: dict[int, _RateMeter] = {}
@@ -471,8 +473,8 @@ class Hub:
         if gate is None:
             gate = self._gates[gate_key] = _Gate(sub.avatar, sub.rate)
         variant = sub.variant
-        vid = self._variant_ids.setdefault(variant, len(self._variant_ids) + 1)
-        self._contract_ids.setdefault(sub.contract, len(self._contract_ids) + 1)
+        vid = self._id_of(self._variant_ids, variant)
+        self._id_of(self._contract_ids, sub.contract)
         key = (vid, framing.key, gate_key)
         group = self._groups.get(key)
         if group is None:
@@ -526,12 +528,30 @@ class Hub:
             gate.users -= 1
             if gate.users <= 0:
                 self._gates.pop((gate.avatar, gate.rate), None)
+            self._forget(group)
         logger.info(
             "subscriber %d left: %d frames sent, %d dropped",
             handle.id,
             handle.sent,
             handle.dropped,
         )
+
+    def _id_of(self, table: dict[Any, int], key: object) -> int:
+        found = table.get(key)
+        if found is None:
+            found = table[key] = next(self._ids)
+        return found
+
+    def _forget(self, group: _Group) -> None:
+        """Drop the ids and converters nobody uses any more (memory stays bounded by
+        the subscribers there are, not by those there were)."""
+        if not any(g.vid == group.vid for g in self._group_list):
+            self._variant_ids.pop(group.variant, None)
+        contract = group.variant[1]
+        if not any(g.variant[1] == contract for g in self._group_list):
+            cid = self._contract_ids.pop(contract, None)
+            for key in [k for k in self._converters if k[0] == cid]:
+                del self._converters[key]
 
     def close_all(self, code: int = CLOSE_GOING_AWAY, reason: str = "relay shutting down") -> None:
         """Close every subscriber (shutdown) and forget them."""
@@ -613,7 +633,7 @@ class Hub:
     # -- rendering (cached per entry) ------------------------------------------------------
 
     def _converted(self, entry: Entry, contract: Contract) -> Converted:
-        cid = self._contract_ids.setdefault(contract, len(self._contract_ids) + 1)
+        cid = self._id_of(self._contract_ids, contract)
         key = ("c", cid)
         conv = entry.cache.get(key)
         if conv is None:

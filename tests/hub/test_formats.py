@@ -141,3 +141,15 @@ def test_tcp_framing() -> None:
     ws = formats.WEBSOCKET.control({"type": "status"}, "msgpack")
     assert ws[0] == 0x82 and msgpack.unpackb(ws[2:]) == {"type": "status"}
     assert struct.unpack("!B", formats.WEBSOCKET.control({"a": 1}, "binary")[:1])[0] == 0x81
+
+
+def test_text_from_a_binary_source_is_the_codec_text_frame() -> None:
+    from relay.protocol import text
+
+    sub = parse_subscription("format=text")
+    f, raw = make_frame(3)
+    got = formats.render(
+        sub.variant, seq=0, frame=f, raw=raw, wire="binary", t=0.0, state="live", converted=None
+    )
+    assert got.data == text.encode_text(f)
+    assert not got.text

@@ -345,3 +345,23 @@ def test_ingest_listener_sees_every_entry() -> None:
     for i in range(3):
         _publish(hub, clock, i)
     assert [e.seq for e in seen] == [0, 1, 2]
+
+
+def test_memory_follows_the_subscribers_there_are() -> None:
+    hub, clock = _hub()
+    for k in range(50):
+        sink = MemorySink()
+        h = hub.subscribe(hub.parse(f"bones={k % 21}&rate={k + 1}"), sink)
+        _publish(hub, clock, k)
+        assert len(_frames(sink)) == 1
+        hub.unsubscribe(h)
+    assert hub._variant_ids == {}
+    assert hub._contract_ids == {}
+    assert hub._converters == {}
+    assert hub._gates == {}
+    # a variant seen again gets a fresh id: nothing cached under the old one is reused
+    sink = MemorySink()
+    hub.subscribe(hub.parse("bones=0&rate=1"), sink)
+    _publish(hub, clock, 60)
+    (msg,) = _frames(sink)
+    assert msg["frame"] == 60 and len(msg["position"]) == 1  # type: ignore[arg-type]

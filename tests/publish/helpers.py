@@ -15,11 +15,12 @@ from websockets.exceptions import ConnectionClosed
 from relay.hub import Hub
 from relay.model import Frame
 from relay.protocol.binary import encode_frame
+from relay.protocol.text import encode_text
 from relay.publish.tcp import TcpPublisher
 from relay.publish.websocket import WebSocketPublisher
 from relay.ring import Ring
 from relay.security import AccessPolicy
-from relay.sources.base import IngestSink, Source, SourceState
+from relay.sources.base import IngestSink, Source, SourceState, Wire
 
 
 class ScriptedSource(Source):
@@ -28,8 +29,11 @@ class ScriptedSource(Source):
 
     kind = "test"
 
-    def __init__(self, rate: float = 120.0, bones: int = 59, avatars: int = 1) -> None:
+    def __init__(
+        self, rate: float = 120.0, bones: int = 59, avatars: int = 1, wire: Wire = "binary"
+    ) -> None:
         super().__init__("test://")
+        self.wire: Wire = wire
         self.rate = rate
         self.bones = bones
         self.avatars = avatars
@@ -51,7 +55,7 @@ class ScriptedSource(Source):
             data=data,
             contacts=(float(index % 2), 1.0),
         )
-        return frame, encode_frame(frame)
+        return frame, encode_frame(frame) if self.wire == "binary" else encode_text(frame)
 
     async def run(self, sink: IngestSink) -> None:
         loop = asyncio.get_running_loop()
@@ -67,7 +71,7 @@ class ScriptedSource(Source):
             for avatar in range(self.avatars):
                 frame, raw = self.make(self.index, avatar)
                 self.sent[(avatar, frame.frame_index)] = (frame, raw)
-                sink.publish(frame, raw, time.time(), "binary")
+                sink.publish(frame, raw, time.time(), self.wire)
             self.index += 1
             k += 1
 
@@ -102,6 +106,7 @@ async def running_relay(
     stall_after: float = 2.0,
     stale_after: float | None = 0.3,
     avatars: int = 1,
+    wire: Wire = "binary",
     tcp: tuple[str | None, ...] = (),
     tcp_write_limit: int = 256 * 1024,
     tcp_send_buffer: int | None = None,
@@ -114,7 +119,7 @@ async def running_relay(
         stall_after=stall_after,
         clock=time.time,
     )
-    source = ScriptedSource(rate=rate, avatars=avatars)
+    source = ScriptedSource(rate=rate, avatars=avatars, wire=wire)
     hub.attach_source(source)
     ws = WebSocketPublisher(hub, "127.0.0.1", 0, policy=policy, **ws_options)  # type: ignore[arg-type]
     await ws.start()

@@ -442,3 +442,77 @@ async def test_direct_writes_interleave_with_the_librarys_own_frames() -> None:
         await asyncio.wait_for(latency, 5)
     seqs = [m["seq"] for m in msgs]  # type: ignore[index]
     assert seqs == list(range(seqs[0], seqs[0] + 90))
+
+
+async def test_sequential_over_websocket_catches_up_after_a_pause() -> None:
+    async with running_relay(
+        ring_frames=512, stall_after=5.0, write_limit=16 * 1024, send_buffer=16 * 1024
+    ) as relay:
+        sock = socket.socket()
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8192)
+        sock.setblocking(False)
+        await asyncio.get_running_loop().sock_connect(sock, ("127.0.0.1", relay.ws.port))
+        async with connect(
+            relay.url("policy=sequential"), sock=sock, compression=None, max_queue=1
+        ) as ws:
+            await ws.recv()
+            await _messages(ws, 3)
+            await asyncio.sleep(0.8)  # not reading: the relay must hold frames back
+            (handle,) = relay.hub.subscribers()
+            behind_seen = handle.episodes
+            msgs = await _messages(ws, 150)
+    assert behind_seen >= 1  # it really fell behind and was caught up from the ring
+    seqs = [m["seq"] for m in msgs]  # type: ignore[index]
+    assert seqs == list(range(seqs[0], seqs[0] + 150))
+    assert all(m["dropped"] == 0 for m in msgs)  # type: ignore[index]
+
+
+async def test_latest_over_websocket_skips_and_says_so() -> None:
+    async with running_relay(
+        ring_frames=512, stall_after=5.0, write_limit=16 * 1024, send_buffer=16 * 1024
+    ) as relay:
+        sock = socket.socket()
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8192)
+        sock.setblocking(False)
+        await asyncio.get_running_loop().sock_connect(sock, ("127.0.0.1", relay.ws.port))
+        async with connect(relay.url(), sock=sock, compression=None, max_queue=1) as ws:
+            await ws.recv()
+            await _messages(ws, 3)
+            await asyncio.sleep(0.8)
+            msgs = await _messages(ws, 150)
+    seqs = [m["seq"] for m in msgs]  # type: ignore[index]
+    dropped = [m["dropped"] for m in msgs]  # type: ignore[index]
+    # every gap in seq is announced by the message after it, and nothing else is
+    for prev, cur, d in zip(seqs, seqs[1:], dropped[1:], strict=False):
+        assert cur - prev - 1 == d
+    assert sum(dropped) > 0
+
+
+async def test_text_source_passthrough_and_transcoding() -> None:
+    from relay.protocol.binary import encode_frame
+    from relay.protocol.text import encode_text
+
+    async with running_relay(wire="text") as relay:
+        text = await connect(relay.url("format=text"), compression=None)
+        binary = await connect(relay.url("format=binary"), compression=None)
+        js = await connect(relay.url("bones=Hips&fields=position"), compression=None)
+        try:
+            for ws in (text, binary, js):
+                await ws.recv()
+            got_text = await _messages(text, 10)
+            got_binary = await _messages(binary, 10)
+            got_json = await _messages(js, 10)
+        finally:
+            await asyncio.gather(text.close(), binary.close(), js.close())
+    sent_text = {raw: frame for frame, raw in relay.source.sent.values()}
+    for data in got_text:
+        assert isinstance(data, bytes) and data in sent_text  # the source's own bytes
+    by_index = {f.frame_index: f for f, _raw in relay.source.sent.values()}
+    for data in got_binary:
+        assert isinstance(data, bytes)
+        (index,) = struct.unpack_from("<I", data, 46)
+        assert data == encode_frame(by_index[index])  # re-encoded once, from the frame
+    for msg in got_json:
+        frame = by_index[msg["frame"]]  # type: ignore[index]
+        assert np.array_equal(np.asarray(msg["position"], np.float32), frame.data[[0], 0:3])  # type: ignore[index]
+    assert encode_text(by_index[1]) == relay.source.sent[(0, 1)][1]
