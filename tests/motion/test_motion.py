@@ -127,7 +127,7 @@ def test_idle_left_arm_follows_the_recording() -> None:
             errors.append(np.linalg.norm(got - expected))
     errors_cm = np.array(errors) * 100
     # the loop is the recording low-passed (20 ms Gaussian): close, not equal
-    assert np.median(errors_cm) < 0.5 and errors_cm.max() < 3.0
+    assert np.median(errors_cm) < 0.2 and errors_cm.max() < 2.0
     # and it really moves: the hand travels tens of centimetres over the recording
     hand = s[:, p.rig.index("LeftHand"), 0:3]
     assert np.ptp(hand, axis=0).max() > 0.2
