@@ -300,7 +300,14 @@ def test_screenshot(dashboard: Dashboard) -> None:
     dashboard.wait_for("d.plotPoints > 100", timeout_s=5)
     ARTIFACTS.mkdir(exist_ok=True)
     path = ARTIFACTS / "dashboard.png"
-    page.screenshot(path=str(path))
+    size = page.viewport_size
+    page.set_viewport_size({"width": 1400, "height": 1180})  # the subscriber table too
+    try:
+        dashboard.wait_for("d.statusPolls > 0")
+        page.wait_for_timeout(400)  # a redraw at the new size
+        page.screenshot(path=str(path))
+    finally:
+        page.set_viewport_size(size)
     assert path.stat().st_size > 20_000  # a real picture, not an empty page
 
 

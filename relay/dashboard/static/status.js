@@ -5,7 +5,7 @@ const POLL_MS = 1500;
 // What a person looks for first; anything else the relay adds follows.
 const SOURCE_KEYS = ["kind", "state", "detail", "rate_hz", "last_frame_age_s", "frames_in", "reconnects"];
 const TOTAL_KEYS = ["session", "frames_sent", "frames_dropped"];
-const SUBSCRIBER_KEYS = ["id", "peer", "transport", "format", "options", "state", "sent", "dropped", "bytes", "lag_frames", "lag_s"];
+const SUBSCRIBER_KEYS = ["id", "peer", "state", "sent", "dropped", "bytes", "lag_frames", "lag_s", "transport", "format", "options"];
 const HIDDEN_KEYS = ["since"];
 const $ = (id) => document.getElementById(id);
 

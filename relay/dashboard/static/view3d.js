@@ -348,17 +348,32 @@ export class SkeletonView {
     this.renderer.render(this.scene, this.camera);
   }
 
+  /** Keep every avatar in view: pan to the centre of their hips, back off if they spread. */
   _follow() {
-    const first = this.avatars.values().next().value;
-    if (!first || !first.joints[0].visible) return;
-    const hips = first.joints[0].position;
+    const hips = [];
+    for (const figure of this.avatars.values()) {
+      if (figure.joints[0].visible) hips.push(figure.joints[0].position);
+    }
+    if (!hips.length) return;
+    const centre = new THREE.Vector3();
+    for (const h of hips) centre.add(h);
+    centre.divideScalar(hips.length);
+    let spread = 0;
+    for (const h of hips) spread = Math.max(spread, Math.hypot(h.x - centre.x, h.z - centre.z));
     const target = this.controls.target;
-    const dx = (hips.x - target.x) * 0.08;
-    const dz = (hips.z - target.z) * 0.08;
+    const dx = (centre.x - target.x) * 0.08;
+    const dz = (centre.z - target.z) * 0.08;
     target.x += dx;
     target.z += dz;
     this.camera.position.x += dx;
     this.camera.position.z += dz;
+    // Only ever zooms out, and slowly: a person's zoom is left alone otherwise.
+    const offset = this.camera.position.clone().sub(target);
+    const need = 2.2 * spread + 2.0;
+    if (offset.length() < need) {
+      offset.setLength(offset.length() + (need - offset.length()) * 0.05);
+      this.camera.position.copy(target).add(offset);
+    }
   }
 
   // ---- read-only views for the page's test hook ----
