@@ -712,11 +712,22 @@ class Hub:
         now = self._now()
         if group.dirty:
             sent += self._deliver_dirty(group, entry, now)
+        if missed:
+            if len(missed) > 8:  # many at once: one pass over the list, not one each
+                out = {id(rec) for rec in missed}
+                clean[:] = [rec for rec in clean if id(rec) not in out]
+            else:
+                for rec in missed:
+                    clean.remove(rec)
         for rec in missed:
             if rec.gone is not None and rec.gone():
-                self.unsubscribe(rec)  # closing, not slow: its publisher is ending it
+                # Closing, not slow: its publisher is ending it. Off the live list
+                # already; fold its counters as of the previous frame, then forget it.
+                rec.sent_extra += group.frames - 1 - rec.base_frames
+                rec.bytes_extra += group.bytes - group.last_len - rec.base_bytes
+                rec.state = DIRTY
+                self.unsubscribe(rec)
                 continue
-            clean.remove(rec)
             self._fell_behind(rec, entry, now)
         for rec in broken:
             self._broken(rec)

@@ -86,21 +86,17 @@ class WebSocketSink:
         self.close_request: tuple[int, str] | None = None
 
     def can_write(self) -> bool:
-        """Open, no fragmented message in progress, transport buffer under its bound."""
-        return (
-            self._protocol.state is OPEN
-            and self._conn.send_in_progress is None
-            and not self._closing()
-            and self._transport.get_write_buffer_size() < self._limit
-        )
+        """Open, no fragmented message in progress, transport buffer under its bound.
+
+        ``paused`` is the connection's own flow-control flag: the server's
+        ``write_limit`` is this sink's bound, so the transport calls ``pause_writing``
+        as soon as its buffer goes above it (and ``resume_writing`` below a quarter)."""
+        conn = self._conn
+        return not conn.paused and conn.send_in_progress is None and self._protocol.state is OPEN
 
     def write(self, data: bytes) -> None:
         """Write one whole, prebuilt frame (dropped if the connection is not open)."""
-        if (
-            self._protocol.state is OPEN
-            and self._conn.send_in_progress is None
-            and not self._closing()
-        ):
+        if self._protocol.state is OPEN and self._conn.send_in_progress is None:
             self._transport.write(data)
 
     def is_gone(self) -> bool:

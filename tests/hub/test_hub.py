@@ -365,3 +365,34 @@ def test_memory_follows_the_subscribers_there_are() -> None:
     _publish(hub, clock, 60)
     (msg,) = _frames(sink)
     assert msg["frame"] == 60 and len(msg["position"]) == 1  # type: ignore[arg-type]
+
+
+def test_many_subscribers_falling_behind_at_once() -> None:
+    hub, clock = _hub()
+    sinks = [MemorySink() for _ in range(40)]
+    for s in sinks:
+        hub.subscribe(hub.parse(""), s)
+    _publish(hub, clock, 0)
+    for s in sinks[::2]:
+        s.writable = False
+    _publish(hub, clock, 1)
+    for s in sinks:
+        s.writable = True
+    _publish(hub, clock, 2)
+    for i, s in enumerate(sinks):
+        got = [(m["seq"], m["dropped"]) for m in _frames(s)]
+        assert got == ([(0, 0), (2, 1)] if i % 2 == 0 else [(0, 0), (1, 0), (2, 0)])
+    stats = {r.id: hub.subscriber_statistics(r) for r in hub.subscribers()}
+    assert sorted(st["sent"] for st in stats.values()) == [2] * 20 + [3] * 20
+
+
+def test_a_closing_connection_is_forgotten_not_reported_slow() -> None:
+    hub, clock = _hub()
+    sink = MemorySink()
+    sink.is_gone = lambda: sink.closed is not None  # type: ignore[attr-defined]
+    hub.subscribe(hub.parse(""), sink)
+    _publish(hub, clock, 0)
+    sink.closed = (1000, "bye")
+    _publish(hub, clock, 1)
+    assert hub.subscribers() == []
+    assert hub.frames_dropped == 0
