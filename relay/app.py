@@ -28,7 +28,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TextIO
+from typing import Any, TextIO
 
 from relay.hub import Hub
 from relay.publish.http import DEFAULT_STATIC
@@ -78,6 +78,8 @@ class ServeSettings:
     static_dir: Path | None = DEFAULT_STATIC
     tick_interval: float = 0.05
     ping_interval: float | None = 20.0
+    nats: Any = None
+    """``relay.config.NatsSettings``: publish every frame on NATS when it has servers."""
 
 
 @dataclass
@@ -89,6 +91,8 @@ class RunningRelay:
     source: Source
     ws: WebSocketPublisher
     tcp: list[TcpPublisher] = field(default_factory=list)
+    nats: Any = None
+    """The ``relay.publish.nats.NatsPublisher`` when NATS publishing is configured."""
 
     def urls(self) -> list[str]:
         """One line per listener, as printed at start."""
@@ -106,6 +110,8 @@ class RunningRelay:
         stats = getattr(self.ws.policy, "statistics", None)
         if stats is not None:
             out["access"] = stats()
+        if self.nats is not None:
+            out["nats"] = self.nats.statistics()
         return out
 
 
@@ -179,7 +185,37 @@ async def start(settings: ServeSettings, *, source: Source | None = None) -> Run
             await listener.close()
         raise
     relay = RunningRelay(settings, hub, source, ws, listeners)
+    _wire_nats(relay)
     return relay
+
+
+def _wire_nats(relay: RunningRelay) -> None:
+    """The NATS publisher (issue 8) when configured, and NATS counters in /metrics."""
+    from relay.publish.nats import NatsCollector, publisher_from_settings
+
+    nats_settings = relay.settings.nats
+    if nats_settings is not None and nats_settings.servers:
+        relay.nats = publisher_from_settings(relay.hub, nats_settings)
+        relay.nats.attach()
+        logger.info(
+            "publishing on NATS %s: %s", relay.nats.link.conn.describe(), relay.nats.subjects
+        )
+    source_stats = relay.source.statistics if relay.hub.source_kind == "nats" else None
+    publisher_stats = relay.nats.statistics if relay.nats is not None else None
+    if source_stats is not None or publisher_stats is not None:
+        collector = NatsCollector(publisher=publisher_stats, source=source_stats)
+        relay.ws.routes.registry.register(collector)
+
+
+async def _run_nats(relay: RunningRelay) -> None:
+    """The NATS publisher; a failure is logged and it starts again: NATS never stops
+    the relay serving its own subscribers."""
+    while True:
+        try:
+            await relay.nats.run()
+        except Exception:
+            logger.exception("NATS publisher failed; starting it again in 1 s")
+        await asyncio.sleep(1.0)
 
 
 async def _run_source(relay: RunningRelay) -> None:
@@ -211,6 +247,8 @@ async def run_relay(relay: RunningRelay) -> None:
             for listener in relay.tcp:
                 tg.create_task(listener.serve_forever(), name=f"tcp-{listener.port}")
             tg.create_task(_watch(relay.hub, relay.settings.tick_interval), name="hub-watch")
+            if relay.nats is not None:
+                tg.create_task(_run_nats(relay), name="nats-publish")
     finally:
         relay.hub.close_all()
         await relay.ws.close()
@@ -285,7 +323,24 @@ def settings_from_args(args: argparse.Namespace) -> ServeSettings:
         stale_after=args.stale_after,
         stall_after=args.stall_after,
         policy=policy,
+        nats=_nats_from_args(args),
     )
+
+
+def _nats_from_args(args: argparse.Namespace) -> Any:
+    """``--nats-publish URL`` (repeatable) and ``--nats-name``: the ``[nats]`` settings."""
+    urls = getattr(args, "nats_publish", None)
+    if not urls:
+        return None
+    import msgspec
+
+    from relay.config import NatsSettings
+
+    given = {"servers": list(urls), "name": getattr(args, "nats_name", "") or ""}
+    try:
+        return msgspec.convert(given, NatsSettings)
+    except (msgspec.ValidationError, ValueError) as exc:
+        raise SystemExit(f"relay serve: --nats-publish/--nats-name: {exc}") from None
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
@@ -312,6 +367,20 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--stall-after", type=float, default=2.0, metavar="SECONDS")
     parser.add_argument("--log-level", default="info")
+    parser.add_argument(
+        "--nats-publish",
+        action="append",
+        metavar="nats://HOST:PORT",
+        help="publish every frame on NATS for edge relays (repeatable, or "
+        "nats://h1:4222,h2:4222 for a cluster); subjects relay.NAME.AVATAR.calc and "
+        "relay.NAME.status",
+    )
+    parser.add_argument(
+        "--nats-name",
+        default="",
+        metavar="NAME",
+        help="this relay's subject token for --nats-publish (default: the host name)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:

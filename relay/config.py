@@ -142,6 +142,40 @@ class ShutdownSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True, 
     grace_period: Annotated[float, msgspec.Meta(gt=0, le=600)] = 10.0
 
 
+class NatsTLSSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    ca: str | None = None
+    """CA bundle that signed the NATS servers' certificates (default: the system's)."""
+    cert: str | None = None
+    key: str | None = None
+
+
+class NatsSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """Publishing every ingested frame on NATS for edge relays (issue 8); off while
+    ``servers`` is empty."""
+
+    servers: tuple[str, ...] = ()
+    name: Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9_-]*$")] = ""
+    """Subject token of this relay (``relay.<name>.<avatar>.calc``); "" = the host name."""
+    prefix: Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9_-]+(\.[A-Za-z0-9_-]+)*$")] = "relay"
+    token: str | None = None
+    token_env: Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z_][A-Za-z0-9_]*$")] | None = None
+    user: str | None = None
+    password: str | None = None
+    creds: str | None = None
+    tls: NatsTLSSettings | None = None
+    queue: Annotated[int, msgspec.Meta(ge=1, le=1_000_000)] = 256
+    reconnect_wait: Annotated[float, msgspec.Meta(gt=0, le=60)] = 0.5
+    connect_timeout: Annotated[float, msgspec.Meta(gt=0, le=60)] = 2.0
+    status_interval: Annotated[float, msgspec.Meta(gt=0, le=60)] = 1.0
+
+    def __post_init__(self) -> None:
+        for url in self.servers:
+            if not re.match(r"^(nats|tls)://[^/\s]+/?$", url):
+                raise ValueError(
+                    f"servers: expected nats://HOST:PORT (or tls://HOST:PORT), got {url!r}"
+                )
+
+
 class Settings(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
     """Everything ``relay serve`` needs; ``Settings()`` is the no-configuration default."""
 
@@ -153,6 +187,7 @@ class Settings(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=
     limits: LimitsSettings = LimitsSettings()
     logging: LoggingSettings = LoggingSettings()
     shutdown: ShutdownSettings = ShutdownSettings()
+    nats: NatsSettings = NatsSettings()
 
 
 # --- errors by path --------------------------------------------------------------------
@@ -305,6 +340,7 @@ def apply_overrides(
     token_file: str | None = None,
     log_level: str | None = None,
     log_format: str | None = None,
+    nats_publish: Sequence[str] | None = None,
 ) -> Settings:
     """The settings with command-line flags applied (a flag beats the file; ``--tcp``
     replaces the file's TCP listeners)."""
@@ -335,6 +371,10 @@ def apply_overrides(
                     format=log_format or s.logging.format,
                 ),
             )
+        if nats_publish:
+            s = msgspec.structs.replace(
+                s, nats=msgspec.structs.replace(s.nats, servers=tuple(nats_publish))
+            )
         # replace() skips validation: round-trip once so a bad flag fails like bad TOML
         return msgspec.convert(msgspec.to_builtins(s), Settings)
     except msgspec.ValidationError as exc:
@@ -351,6 +391,9 @@ def redacted(settings: Settings) -> dict[str, Any]:
     data: dict[str, Any] = msgspec.to_builtins(settings)
     sec = data["security"]
     sec["tokens"] = ["<redacted>" for _ in sec["tokens"]]
+    for secret in ("token", "password"):
+        if data.get("nats", {}).get(secret) is not None:
+            data["nats"][secret] = "<redacted>"
     return data
 
 

@@ -12,6 +12,8 @@ URL                                         source
 ``file://PATH``                             replay a ``relay record`` capture or a
                                             ``.calc`` file (told apart by content)
 ``sim://?bones=59&rate=120``                the simulated performer (relay.sources.sim)
+``nats://HOST:4222/relay.NAME``             another relay's frames over NATS (an edge
+                                            relay; relay.sources.nats has its options)
 ==========================================  =============================================
 
 Options common to every URL (query string): ``format=binary|text|auto`` (auto),
@@ -67,7 +69,7 @@ PYSERIAL_PASSTHROUGH: dict[str, tuple[str, ...]] = {
 }
 """pyserial's own URL options handed to it unchanged (the rest would be refused)."""
 
-SCHEMES = ("tcp", "udp", "serial", "file", "sim", *DIRECT_PYSERIAL, "serial+SCHEME")
+SCHEMES = ("tcp", "udp", "serial", "file", "sim", "nats", *DIRECT_PYSERIAL, "serial+SCHEME")
 
 
 class _Options:
@@ -184,6 +186,10 @@ def source_from_url(url: str) -> Source:
         from relay.sources.sim import SimSource  # the simulation module parses its options
 
         return SimSource.from_url(url)
+    if scheme == "nats":
+        from relay.sources.nats import NatsSource  # an edge relay: parses its own options
+
+        return NatsSource.from_url(url)
     if parts.fragment:
         raise ValueError(f"{url!r}: a source URL has no #fragment")
     opts = _Options(parts.query, url)

@@ -1,0 +1,561 @@
+"""Publishing every ingested frame on NATS, for edge relays (issue 8).
+
+Subjects (``relay.protocol.relayed``): ``PREFIX.NAME.AVATAR.calc`` carries each frame
+once, as its original raw bytes with the relay's arrival stamp ``t``, the avatar, its
+``seq`` and the wire form; ``PREFIX.NAME.status`` carries the source state, on every
+change and once a second.
+
+Publishing never holds ingest back (architecture.md principles 5 and 6):
+
+- the hub calls :meth:`NatsPublisher.on_entry` synchronously for every ring entry; it
+  appends the entry to a bounded buffer and returns. A full buffer, or a NATS connection
+  that is down, drops the frame and counts it;
+- one task drains the buffer into the client (``nc.publish`` only appends to nats-py's
+  write buffer; its flusher task writes to the socket);
+- nats-py reconnects by itself (``max_reconnect_attempts=-1``, every server in the list in
+  turn); the first connect also retries forever, in the background, so a relay started
+  while NATS is down begins publishing when NATS appears. Frames are not buffered while
+  the connection is down: an edge gets live frames, not a backlog of old ones.
+
+Counters (``statistics()``: published, dropped by reason, connected, reconnects) go to
+``/api/status`` through the WebSocket publisher's ``status_extra`` and to ``/metrics``
+through :class:`NatsCollector`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import socket
+import ssl
+import time
+from collections import Counter, deque
+from collections.abc import Awaitable, Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from relay.protocol import relayed
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_PREFIX = "relay"
+DEFAULT_QUEUE = 256
+"""Frames the publisher buffers between ingest and the NATS client (~2 s at 120 Hz)."""
+
+
+def default_name() -> str:
+    """This machine's host name as a subject token (``relay.<name>.0.calc``)."""
+    raw = socket.gethostname().split(".")[0]
+    name = "".join(c if c.isalnum() or c in "_-" else "-" for c in raw).strip("-")
+    return name or "relay"
+
+
+@dataclass(frozen=True)
+class NatsConnection:
+    """How to reach NATS: servers (tried in turn), credentials, TLS, timings."""
+
+    servers: tuple[str, ...]
+    token: str | None = None
+    user: str | None = None
+    password: str | None = None
+    creds: str | None = None
+    """A ``.creds`` file (JWT and NKey seed) for decentralised authentication."""
+    tls: ssl.SSLContext | None = None
+    reconnect_wait: float = 0.5
+    connect_timeout: float = 2.0
+    ping_interval: float = 5.0
+    max_outstanding_pings: int = 2
+    connection_name: str = "relay"
+
+    def __post_init__(self) -> None:
+        if not self.servers:
+            raise ValueError("servers: give at least one NATS server URL")
+        for url in self.servers:
+            scheme = url.partition("://")[0].lower()
+            if "://" not in url or scheme not in ("nats", "tls", "ws", "wss"):
+                raise ValueError(f"servers: {url!r} is not a nats://HOST:PORT URL")
+
+    def describe(self) -> str:
+        return ",".join(_without_password(s) for s in self.servers)
+
+
+def _without_password(url: str) -> str:
+    scheme, sep, rest = url.partition("://")
+    if "@" in rest:
+        rest = "***@" + rest.rsplit("@", 1)[1]
+    return scheme + sep + rest
+
+
+def tls_context(
+    ca: str | None = None, cert: str | None = None, key: str | None = None
+) -> ssl.SSLContext:
+    """A client TLS context: ``ca`` to verify the servers (default: the system's), and a
+    client certificate and key for servers that ask for one."""
+    ctx = ssl.create_default_context(cafile=ca)
+    if cert:
+        ctx.load_cert_chain(cert, key)
+    return ctx
+
+
+Callback = Callable[[], Awaitable[None]]
+
+
+class Link:
+    """One nats-py client with counted, logged lifecycle events (publisher and source)."""
+
+    def __init__(
+        self,
+        conn: NatsConnection,
+        what: str,
+        *,
+        on_disconnected: Callable[[str], None] | None = None,
+        on_reconnected: Callable[[str], None] | None = None,
+        on_error: Callable[[Exception], bool] | None = None,
+    ) -> None:
+        self.conn = conn
+        self.what = what
+        self.nc: Any = None
+        self.connected = False
+        self.connects = 0
+        self.reconnects = 0
+        self.disconnects = 0
+        self.errors: Counter[str] = Counter()
+        self.last_error = ""
+        self.server = ""
+        self._on_disconnected = on_disconnected
+        self._on_reconnected = on_reconnected
+        self._on_error = on_error
+        self._logged_connect_failure = False
+
+    async def connect(self) -> Any:
+        """Connect, retrying forever; the nats-py client, connected."""
+        import nats
+
+        c = self.conn
+        kwargs: dict[str, Any] = {
+            "servers": list(c.servers),
+            "name": c.connection_name,
+            "allow_reconnect": True,
+            "max_reconnect_attempts": -1,
+            "reconnect_time_wait": c.reconnect_wait,
+            "connect_timeout": c.connect_timeout,
+            "ping_interval": c.ping_interval,
+            "max_outstanding_pings": c.max_outstanding_pings,
+            "error_cb": self._error,
+            "disconnected_cb": self._disconnected,
+            "reconnected_cb": self._reconnected,
+            "closed_cb": self._closed,
+            "pending_size": 1024 * 1024,
+        }
+        if c.token:
+            kwargs["token"] = c.token
+        if c.user:
+            kwargs["user"] = c.user
+            kwargs["password"] = c.password or ""
+        if c.creds:
+            kwargs["user_credentials"] = c.creds
+        if c.tls is not None:
+            kwargs["tls"] = c.tls
+        nc = await nats.connect(**kwargs)
+        self.nc = nc
+        self.connected = True
+        self.connects += 1
+        self.server = self._server_name()
+        logger.info("%s: connected to NATS at %s", self.what, self.server)
+        return nc
+
+    def _server_name(self) -> str:
+        url = getattr(self.nc, "connected_url", None)
+        if url is None:
+            return "?"
+        return f"{url.hostname}:{url.port}"
+
+    async def _error(self, exc: Exception) -> None:
+        if self._on_error is not None and self._on_error(exc):
+            return  # handled (and counted) by the owner
+        self.errors[type(exc).__name__] += 1
+        self.last_error = f"{type(exc).__name__}: {exc}"
+        if self.nc is None:
+            # The first connect: one warning, then quiet retries.
+            if not self._logged_connect_failure:
+                self._logged_connect_failure = True
+                logger.warning(
+                    "%s: cannot reach NATS at %s (%s); retrying in the background",
+                    self.what,
+                    self.conn.describe(),
+                    self.last_error,
+                )
+            return
+        logger.debug("%s: NATS error: %s", self.what, self.last_error)
+
+    async def _disconnected(self) -> None:
+        if not self.connected:
+            return
+        self.connected = False
+        self.disconnects += 1
+        why = self.last_error or "connection lost"
+        logger.warning("%s: NATS connection to %s lost (%s)", self.what, self.server, why)
+        if self._on_disconnected is not None:
+            self._on_disconnected(f"NATS connection to {self.server} lost")
+
+    async def _reconnected(self) -> None:
+        self.connected = True
+        self.reconnects += 1
+        self.server = self._server_name()
+        logger.info("%s: reconnected to NATS at %s", self.what, self.server)
+        if self._on_reconnected is not None:
+            self._on_reconnected(self.server)
+
+    async def _closed(self) -> None:
+        self.connected = False
+
+    async def close(self) -> None:
+        nc, self.nc = self.nc, None
+        self.connected = False
+        if nc is not None:
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(nc.close(), 2.0)
+
+    def statistics(self) -> dict[str, object]:
+        return {
+            "servers": self.conn.describe(),
+            "connected": self.connected,
+            "server": self.server if self.connected else None,
+            "connects": self.connects,
+            "reconnects": self.reconnects,
+            "disconnects": self.disconnects,
+            "errors": dict(self.errors),
+            "last_error": self.last_error or None,
+        }
+
+
+@dataclass
+class _Counters:
+    published: int = 0
+    published_bytes: int = 0
+    status_published: int = 0
+    dropped: Counter[str] = field(default_factory=Counter)
+
+
+class NatsPublisher:
+    """Publishes a hub's frames and source state on NATS."""
+
+    def __init__(
+        self,
+        hub: Any,
+        conn: NatsConnection,
+        *,
+        name: str | None = None,
+        prefix: str = DEFAULT_PREFIX,
+        queue_size: int = DEFAULT_QUEUE,
+        status_interval: float = 1.0,
+        clock: Callable[[], float] = time.time,
+    ) -> None:
+        if queue_size < 1:
+            raise ValueError("queue_size must be >= 1")
+        if status_interval <= 0:
+            raise ValueError("status_interval must be > 0")
+        self.hub = hub
+        self.name = relayed.check_token(name or default_name(), "name")
+        self.prefix = relayed.check_prefix(prefix)
+        self.queue_size = queue_size
+        self.status_interval = status_interval
+        self.clock = clock
+        self.link = Link(conn, f"nats publisher {self.prefix}.{self.name}")
+        self.counters = _Counters()
+        self._queue: deque[Any] = deque()
+        self._wake = asyncio.Event()
+        self._subjects: dict[int, str] = {}
+        self._status_subject = relayed.status_subject(self.prefix, self.name)
+        self._attached = False
+        self._full = False
+
+    @property
+    def subjects(self) -> str:
+        return f"{self.prefix}.{self.name}.<avatar>.calc, {self._status_subject}"
+
+    # -- the ingest side (synchronous, never waits) --------------------------------------
+
+    def attach(self) -> None:
+        """Start receiving the hub's entries (idempotent)."""
+        if not self._attached:
+            self.hub.add_ingest_listener(self.on_entry)
+            self._attached = True
+
+    def detach(self) -> None:
+        if self._attached:
+            self.hub.remove_ingest_listener(self.on_entry)
+            self._attached = False
+
+    def on_entry(self, entry: Any) -> None:
+        """The hub's ingest listener: buffer the entry, or drop it and count why."""
+        if not self.link.connected:
+            self.counters.dropped["disconnected"] += 1
+            return
+        queue = self._queue
+        if len(queue) >= self.queue_size:
+            self.counters.dropped["buffer-full"] += 1
+            if not self._full:
+                self._full = True
+                logger.warning(
+                    "nats publisher: buffer full (%d frames): NATS is slow; dropping frames",
+                    self.queue_size,
+                )
+            return
+        queue.append(entry)
+        self._wake.set()
+
+    # -- the task ------------------------------------------------------------------------
+
+    async def run(self) -> None:
+        """Connect (retrying in the background of the relay), then publish until
+        cancelled; the client is closed on the way out."""
+        self.attach()
+        try:
+            nc = await self.link.connect()
+            async with asyncio.TaskGroup() as tg:
+                tg.create_task(self._drain(nc), name="nats-publish-frames")
+                tg.create_task(self._status_loop(nc), name="nats-publish-status")
+        finally:
+            self.detach()
+            await self.link.close()
+
+    async def _drain(self, nc: Any) -> None:
+        from nats import errors
+
+        queue = self._queue
+        counters = self.counters
+        while True:
+            await self._wake.wait()
+            self._wake.clear()
+            while queue:
+                entry = queue.popleft()
+                if not self.link.connected:
+                    counters.dropped["disconnected"] += 1
+                    continue
+                frame = entry.frame
+                subject = self._subjects.get(frame.avatar)
+                if subject is None:
+                    subject = relayed.frame_subject(self.prefix, self.name, frame.avatar)
+                    self._subjects[frame.avatar] = subject
+                try:
+                    payload = relayed.encode_entry(
+                        frame, entry.raw, entry.t, entry.seq, entry.wire
+                    )
+                except Exception:
+                    counters.dropped["encode-error"] += 1
+                    logger.exception("nats publisher: cannot encode a frame")
+                    continue
+                try:
+                    await nc.publish(subject, payload)
+                except (
+                    errors.OutboundBufferLimitError,
+                    errors.ConnectionClosedError,
+                    errors.ConnectionReconnectingError,
+                    errors.FlushTimeoutError,
+                    OSError,
+                ):
+                    counters.dropped["client-error"] += 1
+                    continue
+                except errors.MaxPayloadError:
+                    counters.dropped["too-large"] += 1
+                    continue
+                counters.published += 1
+                counters.published_bytes += len(payload)
+            if self._full:
+                self._full = False
+                logger.info("nats publisher: buffer drained; publishing every frame again")
+
+    async def _status_loop(self, nc: Any) -> None:
+        """The hub's source state on every change (checked every 20 ms) and once a
+        second, so that an edge that joins late learns it."""
+        last: tuple[str, str] | None = None
+        last_sent = 0.0
+        loop = asyncio.get_running_loop()
+        was_connected = True
+        while True:
+            hub = self.hub
+            state = (str(hub.state.value), str(hub.state_detail))
+            now = loop.time()
+            connected = self.link.connected
+            if connected and (
+                state != last or now - last_sent >= self.status_interval or not was_connected
+            ):
+                try:
+                    await nc.publish(self._status_subject, self.status_message())
+                except Exception:
+                    logger.debug("nats publisher: status not sent", exc_info=True)
+                else:
+                    self.counters.status_published += 1
+                    last = state
+                    last_sent = now
+            was_connected = connected
+            await asyncio.sleep(0.02)
+
+    def status_message(self) -> bytes:
+        hub = self.hub
+        export = getattr(hub, "export", None)
+        return relayed.encode_status(
+            relay=self.name,
+            session=str(getattr(hub, "session", "")),
+            source=str(hub.state.value),
+            detail=str(hub.state_detail),
+            kind=str(getattr(hub, "source_kind", "source")),
+            rate_hz=_rate(hub),
+            t=self.clock(),
+            skeleton=str(getattr(hub, "skeleton_variant", "axis-neuron")),
+            export=_export_dict(export),
+        )
+
+    def statistics(self) -> dict[str, object]:
+        c = self.counters
+        return {
+            "subjects": self.subjects,
+            "published": c.published,
+            "published_bytes": c.published_bytes,
+            "status_published": c.status_published,
+            "dropped": sum(c.dropped.values()),
+            "dropped_by_reason": dict(c.dropped),
+            "buffered": len(self._queue),
+            "buffer_size": self.queue_size,
+            **self.link.statistics(),
+        }
+
+
+def _rate(hub: Any) -> float | None:
+    try:
+        rate = hub.rate_hz()
+    except Exception:
+        return None
+    return float(rate) if rate else None
+
+
+def _export_dict(export: Any) -> dict[str, str]:
+    if export is None:
+        return {}
+    out: dict[str, str] = {}
+    for key in ("orientation", "acceleration", "gyro", "gravity"):
+        value = getattr(export, key, None)
+        if value is not None:
+            out[key] = str(value)
+    return out
+
+
+# --- /metrics ----------------------------------------------------------------------------
+
+
+class NatsCollector:
+    """Prometheus metrics from a NATS publisher's and/or a NATS source's statistics;
+    register it on the HTTP routes' registry (``routes.registry.register(...)``)."""
+
+    def __init__(
+        self,
+        publisher: Callable[[], dict[str, Any]] | None = None,
+        source: Callable[[], dict[str, Any]] | None = None,
+    ) -> None:
+        self.publisher = publisher
+        self.source = source
+
+    def collect(self) -> Iterator[Any]:
+        from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
+
+        if self.publisher is not None:
+            s = self.publisher()
+            yield CounterMetricFamily(
+                "relay_nats_published", "Frames published on NATS", value=s["published"]
+            )
+            dropped = CounterMetricFamily(
+                "relay_nats_publish_dropped",
+                "Frames not published on NATS (buffer full, disconnected, ...)",
+                labels=["reason"],
+            )
+            for reason, n in sorted(s["dropped_by_reason"].items()):
+                dropped.add_metric([reason], n)
+            yield dropped
+            yield GaugeMetricFamily(
+                "relay_nats_publish_connected",
+                "1 while the NATS publisher is connected",
+                value=1.0 if s["connected"] else 0.0,
+            )
+            yield CounterMetricFamily(
+                "relay_nats_publish_reconnects",
+                "Times the NATS publisher reconnected",
+                value=s["reconnects"],
+            )
+        if self.source is not None:
+            s = self.source()
+            yield CounterMetricFamily(
+                "relay_nats_received", "Relayed frames received from NATS", value=s["received"]
+            )
+            behind = CounterMetricFamily(
+                "relay_nats_source_dropped",
+                "Relayed frames dropped because this relay fell behind",
+                labels=["reason"],
+            )
+            behind.add_metric(["slow-consumer"], s["slow_consumer_dropped"])
+            behind.add_metric(["late"], s["late_dropped"])
+            yield behind
+            yield CounterMetricFamily(
+                "relay_nats_bad_messages", "Messages on the subjects that were not relayed "
+                "frames or statuses", value=s["bad_messages"],
+            )  # fmt: skip
+            yield GaugeMetricFamily(
+                "relay_nats_source_connected",
+                "1 while the NATS source is connected",
+                value=1.0 if s["connected"] else 0.0,
+            )
+
+
+def publisher_from_settings(hub: Any, settings: Any, servers: Sequence[str] = ()) -> Any:
+    """A :class:`NatsPublisher` from the ``[nats]`` settings (``servers`` from the
+    command line replaces the file's), or None when no server is configured."""
+    import os
+
+    chosen = tuple(servers) or tuple(settings.servers)
+    if not chosen:
+        return None
+    token = settings.token
+    if settings.token_env:
+        token = os.environ.get(settings.token_env) or None
+        if token is None:
+            raise ValueError(f"$.nats.token_env: environment variable {settings.token_env} "
+                             "is not set")  # fmt: skip
+    tls = None
+    if settings.tls is not None:
+        tls = tls_context(settings.tls.ca, settings.tls.cert, settings.tls.key)
+    expanded: list[str] = []
+    for s in chosen:
+        expanded.extend(_split_servers(s))
+    conn = NatsConnection(
+        servers=tuple(expanded),
+        token=token,
+        user=settings.user,
+        password=settings.password,
+        creds=settings.creds,
+        tls=tls,
+        reconnect_wait=settings.reconnect_wait,
+        connect_timeout=settings.connect_timeout,
+        connection_name=f"relay {settings.name or default_name()}",
+    )
+    return NatsPublisher(
+        hub,
+        conn,
+        name=settings.name or None,
+        prefix=settings.prefix,
+        queue_size=settings.queue,
+        status_interval=settings.status_interval,
+    )
+
+
+def _split_servers(value: str) -> list[str]:
+    """``nats://h1:4222,h2:4223`` (or comma-separated full URLs) as one URL per server."""
+    scheme, sep, rest = value.partition("://")
+    if not sep:
+        return [value]
+    out = []
+    for piece in rest.split(","):
+        part = piece.strip()
+        if part:
+            out.append(part if "://" in part else f"{scheme}://{part}")
+    return out
