@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import copy
 from collections import OrderedDict
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -300,13 +301,31 @@ class Performer:
             self._cache.move_to_end(block)
         return cached
 
-    def precompute(self) -> int:
-        """Compute the whole loop now (if it fits the cache); the frames computed."""
+    def precompute(
+        self,
+        avatars: Sequence[Performer] = (),
+        stop: Callable[[], bool] = lambda: False,
+    ) -> int:
+        """Compute the whole loop now, if it fits the cache; the frames computed.
+
+        Blocks are computed in the order this performer and ``avatars`` (its
+        :meth:`with_avatar` clones) will need them from frame 0, so it can run in a worker
+        thread while frames are served (a block both need is computed twice at worst).
+        ``stop()`` is checked between blocks."""
         if self.rate is None or self.loop_frames is None:
             raise ValueError("Performer.precompute needs a rate")
-        blocks = -(-self.loop_frames // BLOCK)
+        n = self.loop_frames
+        blocks = -(-n // BLOCK)
         if blocks > self._cache_blocks:
             return 0
-        for block in range(blocks):
-            self._block(block)
-        return self.loop_frames
+        shifts = [self._frame_shift, *(a._frame_shift for a in avatars)]
+        done = 0
+        for first in range(0, n, BLOCK):
+            for shift in shifts:
+                block = ((first + shift) % n) // BLOCK
+                if block not in self._cache:
+                    if stop():
+                        return done
+                    self._block(block)
+                    done += min(BLOCK, n - block * BLOCK)
+        return done

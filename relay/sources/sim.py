@@ -13,16 +13,17 @@ once (so after a short stall of a busy machine the count over a few seconds stil
 matches the rate), and after a stall of more than :data:`MAX_LAG` (a suspended machine)
 the missed ticks are skipped and counted rather than sent in one burst. Each tick
 publishes one frame per avatar (``Avatar00``, ``Avatar01``, ... with their own seeds
-and places on the walking circle), interleaved, all with frame index ``k``. Frames are
-computed a block at a time and reused lap after lap (see
-:class:`relay.motion.Performer`), so the steady-state cost is a few microseconds per
-frame. The source never ends by itself.
+and places on the walking circle), interleaved, all with frame index ``k``. The loop of
+frames is computed once (a worker thread runs ahead of the ticks) and reused lap after
+lap (see :class:`relay.motion.Performer`), so a frame costs a few microseconds. The
+source never ends by itself.
 """
 
 from __future__ import annotations
 
 import asyncio
 import math
+import threading
 import time
 from collections.abc import Callable
 from urllib.parse import parse_qsl, urlsplit
@@ -179,6 +180,7 @@ class SimSource(Source):
         self._late = 0
         self._skipped = 0
         self._compute = 0.0
+        self._precompute: tuple[int, float] = (0, 0.0)
 
     @classmethod
     def from_url(cls, url: str) -> SimSource:
@@ -186,6 +188,27 @@ class SimSource(Source):
 
     async def run(self, sink: IngestSink) -> None:
         encode = self._encode or make_encoder(self.wire)
+        # The avatars share one loop of frames. A worker thread computes it in the order
+        # the ticks will need it while the first ticks compute what they need themselves,
+        # so frames flow at once and, a few tenths of a second later, no tick waits for a
+        # block to be computed.
+        stop = threading.Event()
+        worker = threading.Thread(
+            target=self._precompute_loop, args=(stop,), name="sim-precompute", daemon=True
+        )
+        worker.start()
+        try:
+            await self._ticks_loop(sink, encode)
+        finally:
+            stop.set()
+
+    def _precompute_loop(self, stop: threading.Event) -> None:
+        began = time.perf_counter()
+        first, *rest = self.performers
+        computed = first.precompute(rest, stop.is_set)
+        self._precompute = (computed, time.perf_counter() - began)
+
+    async def _ticks_loop(self, sink: IngestSink, encode: Callable[[Frame], bytes]) -> None:
         loop = asyncio.get_running_loop()
         start = loop.time()
         k = 0
@@ -223,6 +246,8 @@ class SimSource(Source):
             "frames": self._frames,
             "late_ticks": self._late,
             "skipped_ticks": self._skipped,
+            "precomputed_frames": self._precompute[0],
+            "precompute_s": round(self._precompute[1], 3),
             "compute_us_per_frame": (
                 round(self._compute / self._frames * 1e6, 1) if self._frames else None
             ),
