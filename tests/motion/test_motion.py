@@ -249,4 +249,7 @@ def test_cached_frames_and_avatars_share_one_loop() -> None:
     )
     np.testing.assert_array_equal(a[:, 3:], b[:, 3:])
     np.testing.assert_allclose(other.frame(10).data, other.frame_at(10 / 120.0).data, atol=1e-5)
-    assert p.precompute() == n
+    fresh = Performer(bones=21, motion="idle", rate=60.0)
+    assert fresh.precompute() == fresh.loop_frames  # the whole loop, once
+    assert fresh.precompute() == 0
+    assert Performer(bones=21, rate=1000.0, cache_frames=1000).precompute() == 0  # too long
