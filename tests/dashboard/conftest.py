@@ -57,7 +57,8 @@ def require_chromium() -> str:
 class RelayProcess:
     """``relay serve`` in a subprocess; restartable on the same port."""
 
-    def __init__(self) -> None:
+    def __init__(self, *extra: str) -> None:
+        self.extra = list(extra)
         self.proc: subprocess.Popen[str] | None = None
         self.port: int | None = None
         self.lines: list[str] = []
@@ -82,6 +83,7 @@ class RelayProcess:
             f"127.0.0.1:{port}",
             "--source",
             SIM_SOURCE,
+            *self.extra,
         ]
         self._queue = queue.Queue()
         self.proc = subprocess.Popen(

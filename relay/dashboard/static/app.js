@@ -45,6 +45,7 @@ const st = {
   latency: [], // {at, value} seconds
   stateHistory: [],
   reconnects: 0,
+  refusal: null,
 };
 
 const view = new SkeletonView($("view"));
@@ -69,6 +70,7 @@ const viewSocket = new RelaySocket(viewQuery(), {
     if (msg.source) setSourceState(msg.source);
     if (msg.rate_hz !== undefined) st.sourceRate = msg.rate_hz;
   },
+  onRefused: (info) => explainRefusal(info),
   onConnection: (state, detail) => {
     if (state === "reconnecting" && st.connection === "open") st.reconnects += 1;
     st.connection = state;
@@ -77,6 +79,39 @@ const viewSocket = new RelaySocket(viewQuery(), {
     renderState();
   },
 });
+
+/**
+ * The socket closed before its hello. A browser cannot read a refused handshake, so ask
+ * the relay for the same URL over HTTP: 401/403 (a token is needed or wrong) and 400
+ * (options refused) stop the retries and say why; no answer means the relay is down and
+ * the socket keeps retrying. Asked on the first failure and then every fifth.
+ */
+async function explainRefusal(info) {
+  const attempt = viewSocket.attempt;
+  if (attempt !== 0 && attempt % 5 !== 0) return;
+  const http = new URL(info.url);
+  http.protocol = http.protocol === "wss:" ? "https:" : "http:";
+  let response;
+  try {
+    response = await fetch(http, { cache: "no-store" });
+  } catch {
+    return; // the relay is down: keep retrying
+  }
+  if (![400, 401, 403].includes(response.status)) return;
+  let message = `HTTP ${response.status}`;
+  try {
+    const body = await response.json();
+    if (body && body.message) message = body.message;
+  } catch {
+    // not JSON: keep the status
+  }
+  viewSocket.stop();
+  picker.stopFor(`not subscribed: the relay refused the page's stream (HTTP ${response.status})`);
+  st.refusal = { status: response.status, message };
+  st.connection = "refused";
+  renderConnection();
+  renderState();
+}
 
 function onViewHello(hello) {
   if (hello.session !== st.session) {
@@ -170,6 +205,26 @@ function renderConnection() {
     banner.textContent = d.everOpened
       ? `Lost the relay at ${where}: reconnecting${next}. The figure shows the last frame received.`
       : `Cannot reach the relay at ${where}: retrying${next}.`;
+  } else if (st.connection === "refused") {
+    const r = st.refusal || {};
+    el.textContent = `refused (${r.status ?? "?"})`;
+    banner.hidden = false;
+    banner.dataset.kind = "refused";
+    const needsToken = r.status === 401 || r.status === 403;
+    banner.innerHTML = `<span id="refusal">The relay refused the stream (HTTP ${escapeHtml(r.status ?? "?")}): ${escapeHtml(r.message ?? "")}</span>${
+      needsToken
+        ? ` <form id="token-form">access token <input id="token-input" type="password" autocomplete="off"> <button type="submit">connect</button></form>`
+        : ""
+    }`;
+    const form = document.getElementById("token-form");
+    if (form) {
+      form.addEventListener("submit", (e) => {
+        e.preventDefault();
+        const url = new URL(window.location.href);
+        url.searchParams.set("token", document.getElementById("token-input").value.trim());
+        window.location.assign(url.toString());
+      });
+    }
   } else {
     el.textContent = "connecting";
   }
@@ -325,6 +380,9 @@ window.relayDashboard = Object.freeze({
   },
   get stateHistory() {
     return clone(st.stateHistory);
+  },
+  get refusal() {
+    return clone(st.refusal);
   },
   get reconnects() {
     return st.reconnects;

@@ -57,6 +57,13 @@ export class Picker {
     this._showUrl();
   }
 
+  /** Stop subscribing and say why (the relay refused the page itself). */
+  stopFor(reason) {
+    this.socket.stop();
+    this.subscription = null;
+    this._setError(reason);
+  }
+
   setBones(bones) {
     this.bones = bones.slice();
     const select = $("bone");

@@ -1,0 +1,90 @@
+"""The dashboard against a relay that requires an access token (``--token-file``).
+
+The page cannot read a refused WebSocket handshake; it asks the relay over HTTP, stops
+retrying, says why and offers a token field. With a wrong token it is refused again;
+with the right one it goes live, and never shows the token in the URL it offers.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from tests.dashboard.conftest import Dashboard, RelayProcess
+
+pytestmark = pytest.mark.browser
+
+TOKEN = "dashboard-test-token-0123456789"
+
+
+@pytest.fixture(scope="module")
+def token_relay(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RelayProcess]:
+    path: Path = tmp_path_factory.mktemp("tokens") / "tokens.txt"
+    path.write_text(f"{TOKEN}\n")
+    proc = RelayProcess("--token-file", str(path))
+    proc.start()
+    try:
+        yield proc
+    finally:
+        proc.stop()
+
+
+@pytest.fixture(scope="module")
+def guarded(token_relay: RelayProcess, browser: Any) -> Iterator[Dashboard]:
+    context = browser.new_context(viewport={"width": 1200, "height": 760})
+    page = context.new_page()
+    dash = Dashboard(page=page, relay=token_relay)
+    # Refused handshakes log console errors by design; uncaught exceptions are bugs.
+    page.on("pageerror", lambda err: dash.console_errors.append(f"uncaught: {err}"))
+    page.on("request", lambda req: dash.requests.append(req.url))
+    try:
+        yield dash
+    finally:
+        context.close()
+
+
+def test_without_a_token_the_page_says_so_and_stops(guarded: Dashboard) -> None:
+    page = guarded.page
+    page.goto(f"{guarded.relay.http}/")
+    guarded.wait_for("d.connection === 'refused'", timeout_s=10)
+    assert guarded.hook("d.refusal.status") == 401
+    assert "token" in guarded.hook("d.refusal.message")
+    assert page.locator("#state").inner_text().strip().lower() == "refused"
+    assert page.locator("#banner").is_visible()
+    assert page.locator("#token-input").is_visible()
+    assert page.locator("#picker-error").is_visible()
+    # It stopped: no more handshakes go out.
+    sockets = sum(1 for u in guarded.requests if u.startswith("ws:"))
+    page.wait_for_timeout(2500)
+    assert sum(1 for u in guarded.requests if u.startswith("ws:")) == sockets
+    assert guarded.hook("d.framesReceived") == 0
+    assert guarded.console_errors == []
+
+
+def test_a_wrong_token_is_refused_again(guarded: Dashboard) -> None:
+    page = guarded.page
+    page.fill("#token-input", "not-the-token")
+    with page.expect_navigation():
+        page.press("#token-input", "Enter")
+    assert "token=not-the-token" in page.url
+    guarded.wait_for("d.connection === 'refused'", timeout_s=10)
+    assert guarded.hook("d.refusal.status") in (401, 403)
+    assert guarded.hook("d.framesReceived") == 0
+
+
+def test_the_right_token_goes_live(guarded: Dashboard) -> None:
+    page = guarded.page
+    page.fill("#token-input", TOKEN)
+    with page.expect_navigation():
+        page.click("#token-form button")
+    guarded.wait_for("d.state === 'live' && d.framesReceived > 10", timeout_s=15)
+    assert page.locator("#banner").is_hidden()
+    sub = guarded.wait_for("d.contract && d.pickerFrame && d.contract", timeout_s=10)
+    assert sub["coords"] == "native"
+    # The URL offered to integrators does not carry this page's secret.
+    assert TOKEN not in page.locator("#picker-url").inner_text()
+    assert guarded.hook("d.pickerUrl").count(TOKEN) == 1  # but the page's own socket does
+    assert guarded.console_errors == []
