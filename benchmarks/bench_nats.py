@@ -1,0 +1,181 @@
+"""The NATS hop's added latency: ingest relay -> NATS -> edge relay, on loopback.
+
+Three processes besides this one: a ``nats-server``, an ingest relay (``relay serve
+--source sim://?bones=59&rate=120 --nats-publish ...``) and an edge relay (``relay serve
+--source nats://.../relay.bench``). This process subscribes to both relays over WebSocket
+(``bones=Hips&fields=position``: small messages, so that the client's own decoding stays
+out of the figure) and stamps each frame's receipt. Both relays run on this machine's
+clock, so ``receipt - t`` is the true latency from the ingest relay's arrival stamp:
+
+- ``ingest direct``: arrival at the ingest relay -> its WebSocket subscriber;
+- ``via NATS and the edge``: arrival at the ingest relay -> NATS -> edge relay -> its
+  WebSocket subscriber;
+- ``added by the NATS hop``: per frame seen by both, the edge receipt minus the direct
+  receipt (paired, so the relays' shared costs cancel). Target: p99 <= 2 ms.
+
+    python -m benchmarks.bench_nats          # 20 s window
+    python -m benchmarks.bench_nats --quick  # 5 s window
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import re
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+TARGET_P99_MS = 2.0
+_WS = re.compile(r"\b(ws://[^\s/]+)/stream\b")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _pct(values: list[float], q: float) -> float:
+    s = sorted(values)
+    if not s:
+        return float("nan")
+    return s[min(len(s) - 1, round(q * (len(s) - 1)))]
+
+
+async def _relay(*args: str) -> tuple[str, asyncio.subprocess.Process]:
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "relay", "serve", "--ws", "127.0.0.1:0", *args,
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL, cwd=ROOT,
+    )  # fmt: skip
+    assert proc.stdout is not None
+    while True:
+        line = await asyncio.wait_for(proc.stdout.readline(), 30)
+        if not line:
+            raise RuntimeError(f"relay serve {args} exited {await proc.wait()}")
+        if m := _WS.search(line.decode()):
+            return m[1] + "/stream", proc
+
+
+async def _subscriber(url: str, until: float, out: dict[int, tuple[float, float]]) -> None:
+    from websockets.asyncio.client import connect
+
+    async with connect(url + "?bones=Hips&fields=position", proxy=None, max_queue=None) as ws:
+        await ws.recv()
+        loop = asyncio.get_running_loop()
+        while (left := until - loop.time()) > 0:
+            try:
+                msg = await asyncio.wait_for(ws.recv(), left)
+            except TimeoutError:
+                break
+            now = time.time()
+            m = json.loads(msg)
+            if m.get("type") == "frame":
+                out[m["seq"]] = (m["t"], now)
+
+
+async def _measure(url: str, window: float, warmup: float) -> list[dict[str, object]]:
+    procs: list[asyncio.subprocess.Process] = []
+    try:
+        sim = "sim://?bones=59&rate=120&motion=walk&avatars=1"
+        ingest, p1 = await _relay("--source", sim, "--nats-publish", url, "--nats-name", "bench")
+        procs.append(p1)
+        edge, p2 = await _relay("--source", f"{url}/relay.bench")
+        procs.append(p2)
+        await asyncio.sleep(warmup)
+        direct: dict[int, tuple[float, float]] = {}
+        relayed: dict[int, tuple[float, float]] = {}
+        until = asyncio.get_running_loop().time() + window
+        await asyncio.gather(_subscriber(ingest, until, direct), _subscriber(edge, until, relayed))
+    finally:
+        for p in procs:
+            if p.returncode is None:
+                p.terminate()
+                try:
+                    await asyncio.wait_for(p.wait(), 10)
+                except TimeoutError:
+                    p.kill()
+                    await p.wait()
+    lat_direct = [1000 * (r - t) for t, r in direct.values()]
+    lat_edge = [1000 * (r - t) for t, r in relayed.values()]
+    paired = [1000 * (relayed[s][1] - direct[s][1]) for s in relayed.keys() & direct.keys()]
+    rows: list[dict[str, object]] = []
+    for name, values in (
+        ("ingest direct (WebSocket)", lat_direct),
+        ("via NATS and the edge (WebSocket)", lat_edge),
+        ("added by the NATS hop (paired)", paired),
+    ):
+        rows.append(
+            {
+                "path": name,
+                "frames": len(values),
+                "p50_ms": round(_pct(values, 0.5), 3),
+                "p99_ms": round(_pct(values, 0.99), 3),
+                "max_ms": round(max(values), 3) if values else None,
+            }
+        )
+    rows[-1]["target_p99_ms"] = TARGET_P99_MS
+    rows[-1]["met"] = bool(paired) and _pct(paired, 0.99) <= TARGET_P99_MS
+    expected = int(window * 120)
+    rows[1]["missing"] = max(0, len(direct) - len(relayed))
+    rows[0]["expected"] = expected
+    return rows
+
+
+def run(quick: bool = False) -> list[dict[str, object]]:
+    """Rows: direct and relayed latency, and the hop's added latency (p50/p99, ms)."""
+    window = 5.0 if quick else 20.0
+    binary = shutil.which("nats-server") or "/usr/sbin/nats-server"
+    if not os.path.exists(binary):
+        return [{"path": "nats-server is not installed: not measured"}]
+    port = _free_port()
+    nats = subprocess.Popen(
+        [binary, "-a", "127.0.0.1", "-p", str(port)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+                break
+            except OSError:
+                time.sleep(0.05)
+        url = f"nats://127.0.0.1:{port}"
+        return asyncio.run(_measure(url, window, 1.0 if quick else 2.0))
+    finally:
+        nats.terminate()
+        nats.wait(10)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else argv
+    rows = run(quick="--quick" in args)
+    keys: list[str] = []
+    for r in rows:
+        keys.extend(k for k in r if k not in keys)
+    print("# NATS hop: 120 Hz, 59-bone frames, loopback\n")
+    print("| " + " | ".join(keys) + " |")
+    print("|" + "---|" * len(keys))
+    for r in rows:
+        print("| " + " | ".join(_cell(r.get(k)) for k in keys) + " |")
+    return 0
+
+
+def _cell(v: Any) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, bool):
+        return "yes" if v else "**no**"
+    return str(v)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
