@@ -361,8 +361,8 @@ class Hub:
             else:
                 marks[gate.serial] = -1
         self._marks[entry.position % self.ring.max_frames] = (entry.position, marks)
-        for group in self._group_list:
-            if group.gate in passed:
+        for group in tuple(self._group_list):  # a delivery may end a group
+            if group.gate in passed and group.key in self._groups:
                 self._deliver(group, entry)
         for fn in self._listeners:
             try:
@@ -521,7 +521,7 @@ class Hub:
         group = handle.group
         self._leave(handle)
         handle.state = CLOSED
-        if not len(group):
+        if not len(group) and self._groups.get(group.key) is group:
             del self._groups[group.key]
             self._group_list.remove(group)
             gate = group.gate
@@ -719,16 +719,20 @@ class Hub:
             else:
                 for rec in missed:
                     clean.remove(rec)
+        gone: list[Subscriber] = []
         for rec in missed:
             if rec.gone is not None and rec.gone():
                 # Closing, not slow: its publisher is ending it. Off the live list
-                # already; fold its counters as of the previous frame, then forget it.
+                # already; fold its counters as of the previous frame, then forget it
+                # (once every other missed one is back in a list of the group).
                 rec.sent_extra += group.frames - 1 - rec.base_frames
                 rec.bytes_extra += group.bytes - group.last_len - rec.base_bytes
                 rec.state = DIRTY
-                self.unsubscribe(rec)
+                gone.append(rec)
                 continue
             self._fell_behind(rec, entry, now)
+        for rec in gone:
+            self.unsubscribe(rec)
         for rec in broken:
             self._broken(rec)
         self.frames_sent += sent

@@ -396,3 +396,23 @@ def test_a_closing_connection_is_forgotten_not_reported_slow() -> None:
     _publish(hub, clock, 1)
     assert hub.subscribers() == []
     assert hub.frames_dropped == 0
+
+
+def test_several_closing_at_once_beside_a_slow_one() -> None:
+    hub, clock = _hub()
+    closing = [MemorySink() for _ in range(3)]
+    for s in closing:
+        s.is_gone = lambda s=s: s.closed is not None  # type: ignore[attr-defined]
+        hub.subscribe(hub.parse(""), s)
+    slow = MemorySink()
+    hub.subscribe(hub.parse(""), slow)
+    _publish(hub, clock, 0)
+    for s in closing:
+        s.closed = (1000, "bye")
+    slow.writable = False
+    _publish(hub, clock, 1)
+    slow.writable = True
+    _publish(hub, clock, 2)
+    assert [(m["seq"], m["dropped"]) for m in _frames(slow)] == [(0, 0), (2, 1)]
+    assert len(hub.subscribers()) == 1
+    assert hub.statistics()["groups"] == 1
