@@ -26,7 +26,7 @@ import numpy as np
 
 from relay.motion.bvh import load_recording
 from relay.motion.rig import Rig
-from relay.motion.rotations import Array, euler_yxz, quat_to_matrix, rot_x
+from relay.motion.rotations import Array, euler_yxz, matrix_to_quat, quat_to_matrix, rot_x
 
 CROSSFADE = 0.8
 """Seconds of the recording's end blended into its start."""
@@ -37,12 +37,6 @@ CUTOFF = 15.0
 BREATHS = 4
 """Breaths per loop."""
 BREATH_PITCH = math.radians(0.8)
-
-
-def _quat_from_matrix(r: Array) -> Array:
-    from relay.motion.rotations import matrix_to_quat
-
-    return matrix_to_quat(r)
 
 
 @lru_cache(maxsize=1)
@@ -58,7 +52,7 @@ def _loop() -> tuple[float, int, tuple[str, ...], Array, Array]:
         or (n.startswith(("LeftHand", "LeftInHand")) and n != "LeftHand")
     )
     cols = [names.index(n) for n in moving]
-    q = _quat_from_matrix(euler_yxz(euler[:, cols, :]))  # (F, m, 4)
+    q = matrix_to_quat(euler_yxz(euler[:, cols, :]))  # (F, m, 4)
     # sign continuity in time
     dots = np.sum(q[1:] * q[:-1], axis=-1)
     flips = np.cumprod(np.where(dots < 0, -1.0, 1.0), axis=0)
@@ -105,7 +99,6 @@ class Idle:
         self._static = euler_yxz(static[order])  # (n, 3, 3)
         self._root = load_recording().root_position_cm()[0] / 100.0
         self._moving = np.array([rig.index(n) for n in moving if n in rig.names], dtype=np.intp)
-        m = len(moving)
         cols = np.array(
             [[4 * j + c for c in range(4)] for j, n in enumerate(moving) if n in rig.names]
         ).reshape(-1)
@@ -117,7 +110,6 @@ class Idle:
         # C-contiguous float64 (a strided operand makes matmul skip BLAS: 100x slower)
         self._a = np.ascontiguousarray(c.real * scale, dtype=np.float64)
         self._b = np.ascontiguousarray(-c.imag * scale, dtype=np.float64)
-        self._m = m
         self._spine = [rig.index(n) for n in ("Spine1", "Spine2", "Spine3", "Neck")]
 
     def recording_time(self, frame: float) -> float:

@@ -133,7 +133,6 @@ class Performer:
             self._frame_shift / rate if rate and self.loop_frames else (phase % 1.0) * self.period
         )
         self._m = bvh_to_global(heading_deg)
-        self._bone0 = self._m @ self.rig.bone_frames  # (n, 3, 3)
         self._mount = self.rig.sensor_mounts
         self._feet = (self.rig.index("LeftFoot"), self.rig.index("RightFoot"))
         self._cache: OrderedDict[int, tuple[NDArray[np.float32], NDArray[np.float32]]] = (
