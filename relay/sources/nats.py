@@ -334,6 +334,15 @@ class NatsSource(Source):
             self._bad(self._status_subject, exc)
             return
         self.status_received += 1
+        previous = self.ingest.get("session")
+        if previous is not None and status.get("session") != previous:
+            logger.info(
+                "nats source %s: the ingest relay restarted (session %s -> %s)",
+                self.subject,
+                previous,
+                status.get("session"),
+            )
+            self._next_seq.clear()  # its sequence numbers start again
         self.ingest = status
         if not self._export_checked:
             self._export_checked = True

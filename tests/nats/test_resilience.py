@@ -218,3 +218,62 @@ async def test_garbage_on_the_subjects_is_counted_and_skipped(
         assert edge.hub.state.value == "live"
         seqs = [m["seq"] for m in after]
         assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+
+
+async def test_the_edge_mirrors_the_ingest_relays_source_state(
+    nats_servers: NatsServers,
+) -> None:
+    """Axis Neuron (a stand-in) drops the ingest relay's TCP connection: the edge's
+    subscribers hear ``reconnecting`` from the ingest relay, then ``live`` again."""
+    from relay.protocol.binary import encode_frame
+
+    from .test_envelope import make_frame
+
+    connections = 0
+
+    async def axis_neuron(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        nonlocal connections
+        connections += 1
+        first = connections == 1
+        try:
+            for i in range(10_000):
+                writer.write(encode_frame(make_frame(n=21, index=i % 500, placement="end")))
+                await writer.drain()
+                await asyncio.sleep(1 / 120)
+                if first and i == 120:
+                    break  # Axis Neuron goes away after a second
+        except ConnectionError:
+            pass
+        finally:
+            writer.close()
+
+    calc = await asyncio.start_server(axis_neuron, "127.0.0.1", 0)
+    port = calc.sockets[0].getsockname()[1]
+    server = nats_servers.server()
+    try:
+        async with (
+            relay(f"tcp://127.0.0.1:{port}?backoff=0.3", nats=connection(server.url)) as ingest,
+            relay(f"{server.url}/relay.studio") as edge,
+            subscribe(edge.url + "?bones=Hips&fields=position") as ws,
+        ):
+            await ws.recv()
+            statuses: list[dict[str, Any]] = []
+            after: list[int] = []
+            loop = asyncio.get_running_loop()
+            end = loop.time() + 15
+            while loop.time() < end and len(after) < 30:
+                msg = json.loads(await asyncio.wait_for(ws.recv(), 10))
+                if msg["type"] == "status":
+                    statuses.append(msg)
+                elif any(s["source"] == "reconnecting" for s in statuses):
+                    after.append(msg["seq"])
+        assert connections >= 2
+        mirrored = [s for s in statuses if s["source"] == "reconnecting"]
+        assert mirrored, statuses
+        assert mirrored[0]["detail"].startswith("ingest relay studio:"), mirrored
+        assert statuses[-1]["source"] == "live"
+        assert len(after) == 30 and after == sorted(after)
+        assert ingest.hub.state.value == "live"
+    finally:
+        calc.close()
+        await calc.wait_closed()
