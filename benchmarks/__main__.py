@@ -332,14 +332,33 @@ def main(argv: Sequence[str] | None = None) -> int:
             refused = {v: why for v, why in accepted.items() if why != "ok"}
             out["relay_refused_variants"] = refused
             if refused:
-                mix = tuple(v for v in MIX12 if v not in refused)
+                # A refused binary variant's slot goes to binary native: the mix keeps
+                # 12 slots and a third of the subscribers on each format.
+                mix = tuple(
+                    ("format=binary&coords=native" if v.startswith("format=binary") else "")
+                    if v in refused
+                    else v
+                    for v in MIX12
+                )
+                mix = tuple(v for v in mix if v)
                 for v, w in refused.items():
-                    notes.append(f"relay refuses {v} ({w}): left out of the mix for every target")
+                    fill = (
+                        "binary native takes its slot"
+                        if v.startswith("format=binary")
+                        else ("left out")
+                    )
+                    notes.append(f"relay refuses {v} ({w}): {fill}, for every target")
             if enabled("tcp-mix8"):
                 accepted = fanout.probe(targets["relay"], feeder, "tcp", TCP_MIX)
                 refused_t = {v: w for v, w in accepted.items() if w != "ok"}
                 if refused_t:
-                    tcp_mix = tuple(v for v in TCP_MIX if v not in refused_t)
+                    tcp_mix = tuple(
+                        "format=binary&coords=native"
+                        if v in refused_t and v.startswith("format=binary")
+                        else v
+                        for v in TCP_MIX
+                        if v not in refused_t or v.startswith("format=binary")
+                    )
                     for v, w in refused_t.items():
                         notes.append(f"relay TCP refuses {v} ({w}): left out of the TCP mix")
         out["mix"] = list(mix)

@@ -120,9 +120,28 @@ class Target:
     transports: tuple[str, ...] = ("ws", "tcp")
 
 
+RELAY_CONFIG = """\
+# The benchmark's relay configuration: every subscriber comes from 127.0.0.1, and the
+# default limits (1,000 connections, 100 per address) would refuse most of them.
+[limits]
+max_connections = 100000
+max_connections_per_address = 100000
+
+[logging]
+level = "warning"
+"""
+
+
+def relay_config() -> Path:
+    WORK.mkdir(parents=True, exist_ok=True)
+    path = WORK / "relay-bench.toml"
+    path.write_text(RELAY_CONFIG)
+    return path
+
+
 def relay_command(feeder: int, ep: Endpoints) -> list[str]:
     return [
-        PY, "-m", "relay", "serve",
+        PY, "-m", "relay", "serve", "--config", str(relay_config()),
         "--source", f"tcp://127.0.0.1:{feeder}",
         "--ws", f"127.0.0.1:{ep.ws}",
         "--tcp", f"127.0.0.1:{ep.tcp_fixed}?format=binary",
@@ -157,8 +176,8 @@ def wirelimit_c_target() -> Target | None:
         # is a negotiated connection asking for format=binary, the same bytes after it).
         return [
             str(exe), str(feeder), str(ep.ws), str(ep.tcp_negotiated), "-",
-            str(tpl["json"][0]), str(tpl["json"][1]),
-            str(tpl["msgpack"][0]), str(tpl["msgpack"][1]),
+            str(tpl["json"][0]), str(tpl["json"][1]), str(tpl["json"][2]),
+            str(tpl["msgpack"][0]), str(tpl["msgpack"][1]), str(tpl["msgpack"][2]),
         ]  # fmt: skip
 
     return Target("wirelimit-c", command)
@@ -167,7 +186,8 @@ def wirelimit_c_target() -> Target | None:
 def relay_available() -> str | None:
     """None when ``relay serve`` runs; otherwise why not."""
     res = subprocess.run(
-        [PY, "-m", "relay", "serve", "--help"], capture_output=True, text=True, check=False,
+        [PY, "-m", "relay", "serve", "--help"],
+        capture_output=True, text=True, check=False,
         cwd=ROOT, timeout=60,
     )  # fmt: skip
     if res.returncode != 0 or "--source" not in res.stdout:

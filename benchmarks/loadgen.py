@@ -17,9 +17,9 @@ Figures are taken over a window on the stamps: a message counts when its stamp `
 in ``[W0, W1)`` (after ``--warmup``), and receipt continues for ``--grace`` seconds after
 ``W1`` so late messages are counted late rather than lost. Latency = receipt time
 (``time.time()`` once per ``data_received`` call) - ``t``, both on this machine's clock.
-Delivered = messages counted / (subscribers x distinct stamps seen by any subscriber of the
-same format in the window): every frame that reached at least one subscriber is
-expected by all.
+Delivered = messages counted / (subscribers x distinct frames seen by any subscriber of
+the same format in the window; a frame is its ``seq``, or its stamp where there is none):
+every frame that reached at least one subscriber is expected by all.
 
 Progress lines go to stdout (``ready N``, ``window-start``, ``window-end``); the result is
 the last line, one JSON object.
@@ -85,7 +85,7 @@ class Conn(asyncio.Protocol):
         variant: Variant,
         window: Window,
         *,
-        stamps: set[float],
+        stamps: set[object],
         request: bytes,
         skip_first: bool,
         stuck: bool,
@@ -227,6 +227,10 @@ class Conn(asyncio.Protocol):
             if j < 0:
                 j = buf.find(b"}", i + 4, e)
             t = float(buf[i + 4 : j])
+            ident: object = t
+            q = buf.find(b'"seq":', s, lim)
+            if q >= 0:
+                ident = buf[q + 6 : buf.find(b",", q + 6, lim)]
             k = buf.find(b'"dropped":', s, lim)
             if k >= 0:
                 m = buf.find(b",", k + 10, e)
@@ -234,6 +238,7 @@ class Conn(asyncio.Protocol):
                     dropped = int(buf[k + 10 : m])
         elif fmt == "binary":
             t = F64LE.unpack_from(buf, s + 50)[0]
+            ident = t
         else:
             lim = s + HEAD_SCAN if e - s > HEAD_SCAN else e
             i = buf.find(b"\xa1t", s, lim)
@@ -241,6 +246,12 @@ class Conn(asyncio.Protocol):
                 self.variant.no_stamp += 1
                 return
             t = F64BE.unpack_from(buf, i + 3)[0]
+            ident = t
+            q = buf.find(b"\xa3seq", s, lim)
+            if q >= 0:
+                c = buf[q + 4]
+                # the seq's msgpack encoding, as bytes: identical for the same frame
+                ident = buf[q + 4 : q + 5 + {0xCC: 1, 0xCD: 2, 0xCE: 4, 0xCF: 8}.get(c, 0)]
             k = buf.find(b"\xa7dropped", s, lim)
             if k >= 0:
                 c = buf[k + 8]
@@ -260,7 +271,7 @@ class Conn(asyncio.Protocol):
             v.dropped += dropped
             v.bytes += e - s
             self.count += 1
-            self.stamps.add(t)
+            self.stamps.add(ident)
 
 
 def ws_request(host: str, port: int, path: str) -> bytes:
@@ -307,7 +318,7 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
     variants = [Variant(q, fmt_of(q)) for q in queries]
     window = Window()
     # Stamps agree within a format (JSON text and a float64 may round differently).
-    domains: dict[str, set[float]] = {v.fmt: set() for v in variants}
+    domains: dict[str, set[object]] = {v.fmt: set() for v in variants}
     conns: list[Conn] = []
     stuck: list[Conn] = []
     failures: list[str] = []

@@ -52,7 +52,6 @@ class Client:
     ws: ServerConnection
     fmt: str
     coords: str
-    seq: int = 0
 
 
 clients: list[Client] = []
@@ -90,7 +89,7 @@ def render(
     conv = convert(body, c.coords)
     msg: dict[str, object] = {
         "type": "frame",
-        "seq": c.seq,
+        "seq": head[8],
         "frame": head[8],
         "avatar": head[6],
         "name": head[7].rstrip(b"\0").decode(),
@@ -129,7 +128,6 @@ async def ingest(source: str) -> None:
         contacts = floats[21 * 16 : 21 * 16 + 2].tolist()
         body = np.concatenate([floats[: 21 * 16], floats[21 * 16 + 2 :]]).reshape(59, 16)
         for c in list(clients):
-            c.seq += 1
             with contextlib.suppress(ConnectionClosed):
                 await c.ws.send(render(c, raw, head, body, contacts=contacts, t=t))
 

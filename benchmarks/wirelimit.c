@@ -7,8 +7,9 @@
  * socket buffer is full (EAGAIN) misses the frame; a partial write is finished via EPOLLOUT
  * before that connection gets another frame.
  *
- * usage: wirelimit-c FEEDER_PORT WS_PORT TCP_PORT TCP_FORMAT JSON_TPL JSON_T_OFF
- *                    MSGPACK_TPL MSGPACK_T_OFF
+ * usage: wirelimit-c FEEDER_PORT WS_PORT TCP_PORT TCP_FORMAT JSON_TPL JSON_T_OFF JSON_SEQ_OFF
+ *                    MSGPACK_TPL MSGPACK_T_OFF MSGPACK_SEQ_OFF
+ *   (seq: 7 ASCII digits, 1000000 + n % 9000000, in JSON; a big-endian u32 in msgpack)
  *   ports of 0 are not opened; TCP_FORMAT is binary, json, msgpack, or - (negotiated:
  *   first line = options, answered by one hello line). 127.0.0.1 only.
  */
@@ -187,8 +188,9 @@ static void handshake(int fd) {
 }
 
 int main(int argc, char **argv) {
-    if (argc != 9) {
-        fprintf(stderr, "usage: %s FEEDER_PORT WS_PORT TCP_PORT TCP_FORMAT JSON_TPL OFF MSGPACK_TPL OFF\n", argv[0]);
+    if (argc != 11) {
+        fprintf(stderr, "usage: %s FEEDER_PORT WS_PORT TCP_PORT TCP_FORMAT "
+                        "JSON_TPL T_OFF SEQ_OFF MSGPACK_TPL T_OFF SEQ_OFF\n", argv[0]);
         return 2;
     }
     struct rlimit rl;
@@ -199,11 +201,14 @@ int main(int argc, char **argv) {
     const char *tcp_fmt = argv[4];
     size_t tlen[NFMT];
     char *tpl[NFMT];
-    size_t toff[NFMT];
+    size_t toff[NFMT], soff[NFMT];
     tpl[F_JSON] = read_file(argv[5], &tlen[F_JSON]);
     toff[F_JSON] = (size_t)atol(argv[6]);
-    tpl[F_MSGPACK] = read_file(argv[7], &tlen[F_MSGPACK]);
-    toff[F_MSGPACK] = (size_t)atol(argv[8]);
+    soff[F_JSON] = (size_t)atol(argv[7]);
+    tpl[F_MSGPACK] = read_file(argv[8], &tlen[F_MSGPACK]);
+    toff[F_MSGPACK] = (size_t)atol(argv[9]);
+    soff[F_MSGPACK] = (size_t)atol(argv[10]);
+    uint32_t seq = 0;
     tlen[F_BINARY] = FRAME_BYTES;
     tpl[F_BINARY] = malloc(FRAME_BYTES);
     cl = calloc(MAXFD, sizeof *cl);
@@ -277,6 +282,12 @@ int main(int argc, char **argv) {
                     char stamp[32];
                     snprintf(stamp, sizeof stamp, "%.6f", t);
                     memcpy(tpl[F_JSON] + toff[F_JSON], stamp, 17);
+                    seq++;
+                    char sq[16];
+                    snprintf(sq, sizeof sq, "%07u", 1000000u + seq % 9000000u);
+                    memcpy(tpl[F_JSON] + soff[F_JSON], sq, 7);
+                    for (int b = 0; b < 4; b++)
+                        tpl[F_MSGPACK][soff[F_MSGPACK] + b] = (char)(seq >> (24 - 8 * b));
                     uint64_t bitsd;
                     memcpy(&bitsd, &t, 8);
                     for (int b = 0; b < 8; b++)

@@ -25,7 +25,6 @@ import base64
 import contextlib
 import functools
 import hashlib
-import os
 import shutil
 import socket
 import struct
@@ -47,9 +46,11 @@ BUFFER_BOUND = 256 * 1024
 HELLO = b'{"type":"hello","relay":"wirelimit"}'
 
 
-def templates() -> dict[str, tuple[bytes, int, str]]:
+def templates() -> dict[str, tuple[bytes, int, str, int]]:
     """Per format: a message shaped like the relay's, the offset of ``t`` in it, its
-    kind (``json``: 17 ASCII digits ``%.6f``; ``msgpack``: a big-endian float64)."""
+    kind (``json``: 17 ASCII digits ``%.6f``; ``msgpack``: a big-endian float64), and the
+    offset of ``seq`` (``json``: 7 digits, 1000000 + frame % 9000000; ``msgpack``: a
+    big-endian u32 after ``0xce``)."""
     rng = np.random.default_rng(3)
     data = (rng.normal(size=(59, 16)) * 0.5).astype(np.float32)
     msg: dict[str, object] = {
@@ -72,12 +73,16 @@ def templates() -> dict[str, tuple[bytes, int, str]]:
     placeholder = b'"t":1234567890.123456'
     jt = js.find(placeholder) + 4
     assert jt >= 4
+    js_seq = js.find(b'"seq":1234567') + 6
+    assert js_seq >= 6
     mp_msg = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in msg.items()}
     mp = msgpack.packb(mp_msg, use_single_float=True)
     # use_single_float also shrinks t; write it back as a float64 (what a relay must do)
     i = mp.find(b"\xa1t\xca")
     mp = mp[: i + 2] + b"\xcb" + struct.pack(">d", T_PLACEHOLDER) + mp[i + 7 :]
-    return {"json": (js, jt, "json"), "msgpack": (mp, i + 3, "msgpack")}
+    mp_seq = mp.find(b"\xa3seq\xce") + 5
+    assert mp_seq >= 5
+    return {"json": (js, jt, "json", js_seq), "msgpack": (mp, i + 3, "msgpack", mp_seq)}
 
 
 def ws_header(length: int, opcode: int) -> bytes:
@@ -100,17 +105,28 @@ class Sender:
         self.tpl = templates()
         self.sent = 0
         self.skipped = 0
+        self.seq = 0
 
     def publish(self, raw: bytes, t: float) -> None:
+        self.seq += 1
+        seq = self.seq
         for (fmt, ws), subs in self.subs.items():
             if not subs:
                 continue
             if fmt == "binary":
                 payload = raw
             else:
-                tpl, off, kind = self.tpl[fmt]
-                stamp = (b"%.6f" % t) if kind == "json" else struct.pack(">d", t)
-                payload = tpl[:off] + stamp + tpl[off + len(stamp) :]
+                tpl, off, kind, soff = self.tpl[fmt]
+                if kind == "json":
+                    stamp = b"%.6f" % t
+                    sq = b"%d" % (1000000 + seq % 9000000)
+                else:
+                    stamp = struct.pack(">d", t)
+                    sq = struct.pack(">I", seq)
+                buf = bytearray(tpl)
+                buf[off : off + len(stamp)] = stamp
+                buf[soff : soff + len(sq)] = sq
+                payload = bytes(buf)
             if ws:
                 msg = ws_header(len(payload), 1 if fmt == "json" else 2) + payload
             else:
@@ -246,14 +262,15 @@ def build_c(out_dir: Path) -> Path | None:
     return exe
 
 
-def write_templates(out_dir: Path) -> dict[str, tuple[Path, int]]:
-    """The templates as files for the C program: format -> (path, offset of ``t``)."""
+def write_templates(out_dir: Path) -> dict[str, tuple[Path, int, int]]:
+    """The templates as files for the C program: format -> (path, offset of ``t``,
+    offset of ``seq``)."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    out: dict[str, tuple[Path, int]] = {}
-    for fmt, (body, off, _) in templates().items():
-        path = out_dir / f"template-{os.getpid()}.{fmt}"
+    out: dict[str, tuple[Path, int, int]] = {}
+    for fmt, (body, off, _, soff) in templates().items():
+        path = out_dir / f"template.{fmt}"
         path.write_bytes(body)
-        out[fmt] = (path, off)
+        out[fmt] = (path, off, soff)
     return out
 
 
