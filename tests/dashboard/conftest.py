@@ -184,7 +184,7 @@ def browser() -> Iterator[Any]:
 
 
 @pytest.fixture(scope="module")
-def dashboard(relay: RelayProcess, browser: Any) -> Iterator[Dashboard]:
+def dashboard(browser: Any, relay: RelayProcess) -> Iterator[Dashboard]:
     context = browser.new_context(viewport={"width": 1400, "height": 860})
     page = context.new_page()
     dash = Dashboard(page=page, relay=relay)

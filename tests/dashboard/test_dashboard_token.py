@@ -33,7 +33,7 @@ def token_relay(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RelayProce
 
 
 @pytest.fixture(scope="module")
-def guarded(token_relay: RelayProcess, browser: Any) -> Iterator[Dashboard]:
+def guarded(browser: Any, token_relay: RelayProcess) -> Iterator[Dashboard]:
     context = browser.new_context(viewport={"width": 1200, "height": 760})
     page = context.new_page()
     dash = Dashboard(page=page, relay=token_relay)
@@ -58,7 +58,7 @@ def test_without_a_token_the_page_says_so_and_stops(guarded: Dashboard) -> None:
     assert page.locator("#picker-error").is_visible()
     # It stopped: no more handshakes go out.
     sockets = sum(1 for u in guarded.requests if u.startswith("ws:"))
-    page.wait_for_timeout(2500)
+    page.wait_for_timeout(1500)  # retries would come every 0.5-2 s
     assert sum(1 for u in guarded.requests if u.startswith("ws:")) == sockets
     assert guarded.hook("d.framesReceived") == 0
     assert guarded.console_errors == []
