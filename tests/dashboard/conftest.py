@@ -57,8 +57,9 @@ def require_chromium() -> str:
 class RelayProcess:
     """``relay serve`` in a subprocess; restartable on the same port."""
 
-    def __init__(self, *extra: str) -> None:
+    def __init__(self, *extra: str, source: str = SIM_SOURCE) -> None:
         self.extra = list(extra)
+        self.source = source
         self.proc: subprocess.Popen[str] | None = None
         self.port: int | None = None
         self.lines: list[str] = []
@@ -82,7 +83,7 @@ class RelayProcess:
             "--ws",
             f"127.0.0.1:{port}",
             "--source",
-            SIM_SOURCE,
+            self.source,
             *self.extra,
         ]
         self._queue = queue.Queue()

@@ -123,7 +123,7 @@ function onViewHello(hello) {
   const src = hello.source || {};
   st.sourceKind = src.kind ?? null;
   st.sourceRate = src.rate_hz ?? null;
-  setSourceState(src.state || "live");
+  setSourceState(src.state || null);
   view.setHello(hello);
   const bones = (hello.skeleton && hello.skeleton.bones) || [];
   picker.setBones(bones);
@@ -170,7 +170,7 @@ function currentState() {
   if (st.sourceState === "live" && st.lastFrameLocal && now - st.lastFrameLocal > STALE_AFTER_S) {
     return "stale";
   }
-  return st.sourceState || "live";
+  return st.sourceState || "connecting"; // never "live" unless the relay said so
 }
 
 let shownState = null;

@@ -190,8 +190,9 @@ export class RelaySocket {
         this.gotHello = true;
         this.everOpened = true;
         this.attempt = 0;
-        this._setConnection("open", {});
+        // The hello first: it says what state the source is in before "open" is shown.
         if (this.handlers.onHello) this.handlers.onHello(msg);
+        this._setConnection("open", {});
         break;
       case "status":
         if (this.handlers.onStatus) this.handlers.onStatus(msg);
