@@ -160,6 +160,9 @@ def test_skeleton_matches_the_stream(dashboard: Dashboard) -> None:
 def test_joints_are_drawn_where_the_camera_projects_them(dashboard: Dashboard) -> None:
     """Pause the view, then read the canvas pixels under the projected body joints."""
     page = dashboard.page
+    # Centre the first avatar (follow would keep panning to the middle of both), freeze.
+    page.uncheck("#follow")
+    page.click("#reset-camera")
     page.click("#pause")
     try:
         dashboard.wait_for("d.paused")
@@ -193,6 +196,7 @@ def test_joints_are_drawn_where_the_camera_projects_them(dashboard: Dashboard) -
         )
     finally:
         page.click("#pause")
+        page.check("#follow")
     assert all(j["onScreen"] for j in result), result
     drawn = [j for j in result if j["diff"] > 60]
     assert len(drawn) >= 18, result  # a joint may hide behind another one
