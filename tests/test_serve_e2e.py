@@ -219,3 +219,29 @@ async def test_serve_refuses_bad_settings(args: list[str], words: str) -> None:
     _out, err = await asyncio.wait_for(proc.communicate(), 20)
     assert proc.returncode not in (0, None)
     assert words in err.decode()
+
+
+async def test_serve_with_a_token_file(tmp_path: object) -> None:
+    from pathlib import Path
+
+    from websockets.exceptions import InvalidStatus
+
+    tokens = Path(str(tmp_path)) / "tokens"
+    tokens.write_text("# who may subscribe\nalpha-1\nbeta-2\n")
+    async with relay_serve("--token-file", str(tokens), "--tcp", "127.0.0.1:0") as (proc, urls):
+        _http, ws_url, negotiated = urls
+        with pytest.raises(InvalidStatus) as info:
+            await connect(ws_url, compression=None)
+        assert info.value.response.status_code == 401
+        async with connect(ws_url + "?token=beta-2", compression=None) as ws:
+            assert orjson.loads(await ws.recv())["type"] == "hello"
+        headers = {"Authorization": "Bearer alpha-1"}
+        async with connect(ws_url, compression=None, additional_headers=headers) as ws:
+            assert orjson.loads(await ws.recv())["type"] == "hello"
+        port = int(negotiated.rsplit(":", 1)[1])
+        reader, writer = await asyncio.open_connection("127.0.0.1", port)
+        writer.write(b"format=json\n")
+        error = orjson.loads(await asyncio.wait_for(reader.read(), 10))
+        writer.close()
+        assert error["status"] == 401
+    assert proc.returncode == 0
