@@ -20,12 +20,13 @@ pytestmark = [pytest.mark.nats, pytest.mark.timeout(60)]
 SIM = "sim://?bones=59&rate=120&motion=walk&avatars=2"
 
 
-async def collect(ws: ClientConnection, seconds: float) -> list[Any]:
-    """Every message for ``seconds`` (JSON decoded; binary kept as bytes)."""
+async def collect(ws: ClientConnection, count: int, within: float = 20.0) -> list[Any]:
+    """The next ``count`` messages (JSON decoded; binary kept as bytes), or what came
+    within ``within`` seconds."""
     out: list[Any] = []
     loop = asyncio.get_running_loop()
-    end = loop.time() + seconds
-    while (left := end - loop.time()) > 0:
+    end = loop.time() + within
+    while len(out) < count and (left := end - loop.time()) > 0:
         try:
             msg = await asyncio.wait_for(ws.recv(), left)
         except TimeoutError:
@@ -45,12 +46,12 @@ async def test_edge_subscribers_see_the_ingest_relays_frames(nats_servers: NatsS
         relay(f"{server.url}/relay.studio") as edge,
     ):
         await wait_for(lambda: edge.hub.frames_in > 10, 15, "frames at the edge")
-        opts = "?format=json&coords=native"
+        opts = "?format=json&coords=native&policy=sequential"
         async with (
             subscribe(ingest.url + opts) as a,
             subscribe(edge.url + opts) as b,
-            subscribe(ingest.url + "?format=binary") as ab,
-            subscribe(edge.url + "?format=binary") as bb,
+            subscribe(ingest.url + "?format=binary&policy=sequential") as ab,
+            subscribe(edge.url + "?format=binary&policy=sequential") as bb,
         ):
             hello_a, hello_b = json.loads(await a.recv()), json.loads(await b.recv())
             await ab.recv()
@@ -58,14 +59,14 @@ async def test_edge_subscribers_see_the_ingest_relays_frames(nats_servers: NatsS
             assert hello_b["source"]["state"] == "live"
             assert hello_a["skeleton"] == hello_b["skeleton"]
             got = await asyncio.gather(
-                collect(a, 1.5), collect(b, 1.5), collect(ab, 1.5), collect(bb, 1.5)
+                collect(a, 240), collect(b, 240), collect(ab, 240), collect(bb, 240)
             )
         assert ingest.nats is not None
         stats = ingest.nats.statistics()
         edge_stats = edge.hub.statistics()["source"]
     fa, fb = frames(got[0]), frames(got[1])
     common = sorted(set(fa) & set(fb))
-    assert len(common) > 150, (len(fa), len(fb), len(common))  # 2 avatars x 120 Hz
+    assert len(common) > 100, (len(fa), len(fb), len(common))  # 2 avatars x 120 Hz
     assert {k[0] for k in common} == {0, 1}
     for key in common:
         x, y = fa[key], fb[key]
@@ -83,10 +84,11 @@ async def test_edge_subscribers_see_the_ingest_relays_frames(nats_servers: NatsS
         assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
     # binary passthrough: the edge's bytes are the source's bytes
     binary_a, binary_b = set(got[2]), got[3]
-    assert len(binary_b) > 150
-    assert sum(m in binary_a for m in binary_b) > 150
+    assert len(binary_b) == 240
+    assert sum(m in binary_a for m in binary_b) > 100
     assert all(isinstance(m, bytes) and m[:2] == b"\xff\x88" for m in binary_b)
-    assert stats["connected"] is True and stats["published"] > 300
+    assert stats["connected"] is True
+    assert stats["published"] >= edge_stats["received"] > 240  # type: ignore[operator]
     # nothing dropped once connected (frames before the first connect are counted)
     assert set(stats["dropped_by_reason"]) <= {"disconnected"}  # type: ignore[arg-type]
     assert isinstance(edge_stats, dict)
@@ -107,19 +109,19 @@ async def test_text_frames_arrive_as_sent_with_their_values(
     ):
         await wait_for(lambda: edge.hub.frames_in > 10, 15, "frames at the edge")
         async with (
-            subscribe(ingest.url + "?format=text") as a,
-            subscribe(edge.url + "?format=text") as b,
-            subscribe(ingest.url + "?format=json") as aj,
-            subscribe(edge.url + "?format=json") as bj,
+            subscribe(ingest.url + "?format=text&policy=sequential") as a,
+            subscribe(edge.url + "?format=text&policy=sequential") as b,
+            subscribe(ingest.url + "?format=json&policy=sequential") as aj,
+            subscribe(edge.url + "?format=json&policy=sequential") as bj,
         ):
             for ws in (a, b, aj, bj):
                 await ws.recv()
             got = await asyncio.gather(
-                collect(a, 1.0), collect(b, 1.0), collect(aj, 1.0), collect(bj, 1.0)
+                collect(a, 120), collect(b, 120), collect(aj, 120), collect(bj, 120)
             )
     sent = {bytes(m) if isinstance(m, bytes) else m.encode() for m in got[0]}
     relayed = [bytes(m) if isinstance(m, bytes) else m.encode() for m in got[1]]
-    assert len(relayed) > 60 and sum(m in sent for m in relayed) > 60
+    assert len(relayed) == 120 and sum(m in sent for m in relayed) > 60
     fa, fb = frames(got[2]), frames(got[3])
     common = set(fa) & set(fb)
     assert len(common) > 60

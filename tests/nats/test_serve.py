@@ -68,7 +68,10 @@ async def test_two_relay_processes_chained_over_nats(nats_servers: NatsServers) 
         serve("--source", sim, "--nats-publish", server.url, "--nats-name", "cli") as (a, pa),
         serve("--source", f"{server.url}/relay.cli") as (b, pb),
     ):
-        async with subscribe(a + "/stream") as wa, subscribe(b + "/stream") as wb:
+        async with (
+            subscribe(a + "/stream?policy=sequential") as wa,
+            subscribe(b + "/stream?policy=sequential") as wb,
+        ):
             await wa.recv()
             hello = json.loads(await wb.recv())
             # the edge may still be connecting: wait for its first frames
@@ -76,7 +79,7 @@ async def test_two_relay_processes_chained_over_nats(nats_servers: NatsServers) 
                 msg = json.loads(await asyncio.wait_for(wb.recv(), 20))
                 if msg["type"] == "frame":
                     break
-            got = await asyncio.gather(collect(wa, 1.5), collect(wb, 1.5))
+            got = await asyncio.gather(collect(wa, 240), collect(wb, 240))
         assert hello["source"]["kind"] == "nats"
         fa, fb = frames(got[0]), frames(got[1])
         common = set(fa) & set(fb)
