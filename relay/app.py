@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
+import dataclasses
 import importlib
 import logging
 import ssl
@@ -28,7 +28,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO, cast
 
 from relay.hub import Hub
 from relay.publish.http import DEFAULT_STATIC
@@ -38,6 +38,9 @@ from relay.ring import Ring
 from relay.security import AccessPolicy
 from relay.sources.base import Source, SourceState
 from relay.subscription import SubscriptionError
+
+if TYPE_CHECKING:
+    from relay.config import Settings
 
 logger = logging.getLogger(__name__)
 
@@ -80,6 +83,10 @@ class ServeSettings:
     ping_interval: float | None = 20.0
     nats: Any = None
     """``relay.config.NatsSettings``: publish every frame on NATS when it has servers."""
+    grace_period: float = 10.0
+    """Seconds the ordered shutdown may take before what is left is cancelled."""
+    stats_interval: float = 0.0
+    """Seconds between statistics log lines (0: none)."""
 
 
 @dataclass
@@ -279,6 +286,260 @@ async def serve(
     await run_relay(relay)
 
 
+# -- the daemon: configuration file, lifecycle, logging, security (issue 6) -----------
+
+
+def settings_from_config(config: Settings) -> ServeSettings:
+    """The ServeSettings of a resolved configuration: the source URL with its export
+    settings, the listeners with their TLS contexts, the access policy with its tokens.
+
+    Raises ``relay.config.ConfigError`` (by path) for what cannot be used."""
+    from relay.config import parse_hostport, source_url
+    from relay.security import ssl_context_for
+
+    ws_host, ws_port = parse_hostport(config.websocket.listen)
+    tcp = []
+    for i, listener in enumerate(config.tcp):
+        host, port = parse_hostport(listener.listen)
+        ctx = ssl_context_for(listener.tls, where=f"$.tcp[{i}].tls")
+        tcp.append(TcpListen(host, port, listener.profile, ctx))
+    return ServeSettings(
+        source=source_url(config.source),
+        ws_host=ws_host,
+        ws_port=ws_port,
+        tcp=tuple(tcp),
+        ring_frames=config.ring.capacity,
+        policy=AccessPolicy.from_settings(config),
+        ws_ssl=ssl_context_for(config.websocket.tls, where="$.websocket.tls"),
+        nats=config.nats,
+        grace_period=config.shutdown.grace_period,
+        stats_interval=config.logging.stats_interval,
+    )
+
+
+def resolve_args(args: argparse.Namespace) -> tuple[Settings, ServeSettings]:
+    """The configuration file (``--config``, or the defaults) with the flags over it,
+    and the ServeSettings it maps to. Raises ConfigError."""
+    from relay.config import ConfigError, apply_overrides, load_settings
+
+    config = load_settings(getattr(args, "config", None))
+    config = apply_overrides(
+        config,
+        source=args.source,
+        ws=args.ws,
+        tcp=args.tcp,
+        token_file=args.token_file,
+        log_level=getattr(args, "log_level", None),
+        log_format=getattr(args, "log_format", None),
+        nats_publish=getattr(args, "nats_publish", None),
+        nats_name=getattr(args, "nats_name", None) or None,
+    )
+    settings = settings_from_config(config)
+    changes: dict[str, Any] = {}
+    if args.ring_frames is not None:
+        if args.ring_frames < 2:
+            raise ConfigError("--ring-frames: at least 2")
+        changes["ring_frames"] = args.ring_frames
+    if args.stale_after is not None:
+        if args.stale_after <= 0:
+            raise ConfigError("--stale-after: a number of seconds above 0")
+        changes["stale_after"] = args.stale_after
+    if args.stall_after is not None:
+        if args.stall_after <= 0:
+            raise ConfigError("--stall-after: a number of seconds above 0")
+        changes["stall_after"] = args.stall_after
+    if changes:
+        settings = dataclasses.replace(settings, **changes)
+    return config, settings
+
+
+def startup_summary(relay: RunningRelay, config: Settings | None = None) -> str:
+    """The one INFO line at start: version, source, listeners, security, limits."""
+    from relay import __version__
+
+    policy = relay.ws.policy
+    listeners = [relay.ws.url, *(f"{t.url} ({t.kind})" for t in relay.tcp)]
+    tls = sum(1 for x in (relay.settings.ws_ssl, *(t.ssl for t in relay.settings.tcp)) if x)
+    parts = [
+        f"relay {__version__} started",
+        f"session {relay.hub.session}",
+        f"source {relay.source.url} ({relay.hub.source_kind})",
+        "listening on " + ", ".join(listeners),
+        "tokens required" if policy.requires_token else "no tokens",
+        f"{tls} TLS listener(s)",
+        f"limits {policy.max_connections} connections, "
+        f"{policy.max_connections_per_address} per address",
+        f"grace {relay.settings.grace_period:g} s",
+    ]
+    if config is not None:
+        parts.append(f"log {config.logging.level}/{config.logging.format}")
+    return "; ".join(parts)
+
+
+def statistics_line(relay: RunningRelay, previous: dict[str, float]) -> str:
+    """The periodic statistics line: totals, and what changed since the last line."""
+    stats = relay.hub.statistics()
+    src: Any = stats.get("source") or {}
+    access = relay.ws.policy.statistics()
+    refused: Any = access.get("refused") or {}
+    now = {
+        "frames_in": float(src.get("frames_in") or 0),
+        "frames_sent": float(cast(Any, stats.get("frames_sent")) or 0),
+        "frames_dropped": float(cast(Any, stats.get("frames_dropped")) or 0),
+    }
+    delta = {k: v - previous.get(k, 0.0) for k, v in now.items()}
+    previous.update(now)
+    rate = src.get("rate_hz")
+    rate_text = f" {float(rate):.1f} Hz" if isinstance(rate, int | float) else ""
+    subs: Any = stats.get("subscribers") or []
+    discarded = sum(int(v) for v in (src.get("discarded_bytes") or {}).values())
+    return (
+        f"statistics: source {src.get('state')}{rate_text}; "
+        f"frames in {int(now['frames_in'])} (+{int(delta['frames_in'])}), "
+        f"sent +{int(delta['frames_sent'])}, dropped +{int(delta['frames_dropped'])}; "
+        f"subscribers {len(subs)}, connections {access.get('connections')}, "
+        f"refused {sum(int(v) for v in refused.values())}; "
+        f"reconnects {src.get('reconnects', 0)}, discarded bytes {discarded}"
+    )
+
+
+def _stop_accepting(relay: RunningRelay) -> None:
+    """Close the listening sockets; established connections stay until the next phase."""
+    ws_server: Any = getattr(relay.ws, "_server", None)
+    if ws_server is not None:
+        # the listening socket only: websockets' own close() (next phase) sends the 1001s
+        ws_server.server.close()
+    for listener in relay.tcp:
+        server: Any = getattr(listener, "_server", None)
+        if server is not None:
+            server.close()
+
+
+async def _end_tasks(tasks: Sequence[asyncio.Task[Any]]) -> None:
+    for task in tasks:
+        task.cancel()
+    if tasks:
+        await asyncio.wait(tasks)
+
+
+async def daemon(
+    settings: ServeSettings,
+    config: Settings | None = None,
+    *,
+    out: TextIO | None = None,
+    source: Source | None = None,
+) -> int:
+    """``relay serve`` as a service: start, print the URLs, run every part as a named,
+    supervised task until SIGTERM/SIGINT or a crash, then shut down in order within the
+    grace period. Returns the exit status (relay.lifecycle)."""
+    from relay.lifecycle import EXIT_FAILURE, EXIT_USAGE, Lifecycle, Phase, periodic
+
+    life = Lifecycle(settings.grace_period)
+    life.install_signal_handlers()
+    try:
+        relay = await start(settings, source=source)
+    except OSError as exc:
+        logger.error("cannot start: %s", exc)
+        return EXIT_FAILURE
+    except (SubscriptionError, ValueError) as exc:
+        logger.error("cannot start: %s", exc)
+        return EXIT_USAGE
+    stream = out if out is not None else sys.stdout
+    for line in relay.urls():
+        print(f"relay: {line}", file=stream, flush=True)
+    if relay.hub.source_kind == "sim" and settings.source == DEFAULT_SOURCE:
+        print(
+            "relay: streaming the built-in simulated performer (no source configured); "
+            "open the dashboard URL above",
+            file=stream,
+            flush=True,
+        )
+    logger.info("%s", startup_summary(relay, config))
+    for spec, listener in zip(settings.tcp, relay.tcp, strict=True):
+        if spec.options is not None and relay.ws.policy.requires_token:
+            logger.warning(
+                "TCP fixed-profile listener %s has no handshake to present a token: "
+                "with tokens required it refuses every client",
+                listener.url,
+            )
+
+    source_task = asyncio.create_task(_run_source(relay), name="source")
+    life.watch(source_task, essential=False)  # an ended input leaves the ring served
+    serving: list[asyncio.Task[Any]] = [
+        asyncio.create_task(relay.ws.serve_forever(), name="ws"),
+        *(
+            asyncio.create_task(listener.serve_forever(), name=f"tcp-{listener.port}")
+            for listener in relay.tcp
+        ),
+    ]
+    for task in serving:
+        life.watch(task)
+    helpers = [
+        asyncio.create_task(_watch(relay.hub, settings.tick_interval), name="hub-watch"),
+    ]
+    if relay.nats is not None:
+        helpers.append(asyncio.create_task(_run_nats(relay), name="nats-publish"))
+    previous: dict[str, float] = {}
+    helpers.append(
+        asyncio.create_task(
+            periodic(
+                settings.stats_interval,
+                lambda: logger.info("%s", statistics_line(relay, previous)),
+            ),
+            name="statistics",
+        )
+    )
+    for task in helpers:
+        life.watch(task, essential=False)
+
+    await life.wait_stop()
+
+    async def close_websockets() -> None:
+        await relay.ws.close()
+
+    async def close_tcp() -> None:
+        await asyncio.gather(*(listener.close() for listener in relay.tcp))
+
+    async def close_hub() -> None:
+        relay.hub.close_all()
+        if serving:
+            await asyncio.wait(serving)
+
+    async def stop_source() -> None:
+        await _end_tasks([source_task, *helpers])
+        close = getattr(relay.nats, "close", None)
+        if close is not None:
+            result = close()
+            if asyncio.iscoroutine(result):
+                await result
+
+    async def stop_accepting() -> None:
+        _stop_accepting(relay)
+
+    clean = await life.shutdown(
+        [
+            Phase("stop accepting", stop_accepting),
+            Phase("close WebSockets (1001)", close_websockets),
+            Phase("close TCP subscribers", close_tcp),
+            Phase("close the hub", close_hub),
+            Phase("stop the source", stop_source),
+        ],
+        leftovers=[source_task, *serving, *helpers],
+    )
+    code = life.exit_code
+    if life.crashed:
+        logger.error("relay stopped after a failure (exit %d)", code)
+    else:
+        logger.log(
+            logging.INFO if clean else logging.WARNING,
+            "relay stopped%s%s (exit %d)",
+            f" on {life.signal.name}" if life.signal is not None else "",
+            "" if clean else ", not cleanly",
+            code,
+        )
+    return code
+
+
 # -- command line ----------------------------------------------------------------------
 
 
@@ -292,39 +553,14 @@ def _hostport(value: str, flag: str) -> tuple[str, int]:
 
 
 def settings_from_args(args: argparse.Namespace) -> ServeSettings:
-    """The ServeSettings of the command line (SystemExit with a message when bad)."""
-    ws_host, ws_port = _hostport(args.ws, "--ws")
-    tcp: list[TcpListen] = []
-    for value in args.tcp or ():
-        listen, sep, options = value.partition("?")
-        host, port = _hostport(listen, "--tcp")
-        tcp.append(TcpListen(host, port, options if sep else None))
-    policy = AccessPolicy()
-    if args.token_file:
-        from relay.security import read_token_file
+    """The ServeSettings of the command line and its ``--config`` file (SystemExit with
+    a message when bad)."""
+    from relay.config import ConfigError
 
-        try:
-            tokens = read_token_file(args.token_file)
-            policy = AccessPolicy(tokens=tokens)
-        except TypeError:  # pragma: no cover - an access policy without tokens
-            raise SystemExit("relay serve: --token-file is not supported yet") from None
-        except Exception as exc:
-            raise SystemExit(f"relay serve: --token-file: {exc}") from None
-    if args.ring_frames < 2:
-        raise SystemExit("relay serve: --ring-frames: at least 2")
-    if args.stale_after is not None and args.stale_after <= 0:
-        raise SystemExit("relay serve: --stale-after: a number of seconds above 0")
-    return ServeSettings(
-        source=args.source,
-        ws_host=ws_host,
-        ws_port=ws_port,
-        tcp=tuple(tcp),
-        ring_frames=args.ring_frames,
-        stale_after=args.stale_after,
-        stall_after=args.stall_after,
-        policy=policy,
-        nats=_nats_from_args(args),
-    )
+    try:
+        return resolve_args(args)[1]
+    except ConfigError as exc:
+        raise SystemExit(f"relay serve: {exc}") from None
 
 
 def _nats_from_args(args: argparse.Namespace) -> Any:
@@ -345,28 +581,68 @@ def _nats_from_args(args: argparse.Namespace) -> Any:
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     """Add this command's options."""
-    parser.add_argument(
-        "--source", default=DEFAULT_SOURCE, metavar="URL", help=f"default {DEFAULT_SOURCE}"
+    parser.description = (
+        "Run the relay: ingest one Calc source and fan it out over WebSocket/HTTP and TCP. "
+        "With no configuration it streams the built-in simulated performer on "
+        f"{DEFAULT_WS} and prints the URLs to open. Flags override the --config file."
+    )
+    parser.epilog = (
+        "Exit status: 0 after SIGTERM/SIGINT and a clean shutdown within the grace period "
+        "(listeners stop accepting, WebSockets close with 1001, TCP subscribers and the "
+        "source close); 1 after a crash (logged with its traceback), a port that cannot "
+        "be bound, or a shutdown that ran out of time; 2 for a configuration or usage "
+        "error; 130 (SIGINT) or 143 (SIGTERM) when a second signal forces the exit. "
+        "Logs go to standard error, the URLs to standard output."
     )
     parser.add_argument(
-        "--ws", default=DEFAULT_WS, metavar="HOST:PORT", help="WebSocket and HTTP listener"
+        "--config",
+        metavar="FILE",
+        help="TOML configuration (see config/relay.toml; check it with relay check-config)",
+    )
+    parser.add_argument(
+        "--source", default=None, metavar="URL", help=f"Calc source (default {DEFAULT_SOURCE})"
+    )
+    parser.add_argument(
+        "--ws",
+        default=None,
+        metavar="HOST:PORT",
+        help=f"WebSocket and HTTP listener (default {DEFAULT_WS}; port 0: any free port)",
     )
     parser.add_argument(
         "--tcp",
         action="append",
         metavar="HOST:PORT[?OPTIONS]",
-        help="TCP listener (repeatable): with ?OPTIONS a fixed profile "
+        help="TCP listener (repeatable; replaces the file's): with ?OPTIONS a fixed profile "
         "(?format=binary: a drop-in Axis Neuron Calc port), without them negotiated",
     )
     parser.add_argument(
         "--token-file", metavar="FILE", help="access tokens, one per line: required of everyone"
     )
-    parser.add_argument("--ring-frames", type=int, default=1024, metavar="N")
+    parser.add_argument(
+        "--ring-frames", type=int, default=None, metavar="N", help="frames kept (default 1024)"
+    )
     parser.add_argument(
         "--stale-after", type=float, default=None, metavar="SECONDS", help="default ~0.5 s"
     )
-    parser.add_argument("--stall-after", type=float, default=2.0, metavar="SECONDS")
-    parser.add_argument("--log-level", default="info")
+    parser.add_argument(
+        "--stall-after",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="close a subscriber unwritable this long (default 2)",
+    )
+    parser.add_argument(
+        "--log-level",
+        default=None,
+        choices=("debug", "info", "warning", "error", "critical"),
+        help="default info (or the file's [logging] level)",
+    )
+    parser.add_argument(
+        "--log-format",
+        default=None,
+        choices=("text", "json"),
+        help="text, or one JSON object per line (default text, or the file's)",
+    )
     parser.add_argument(
         "--nats-publish",
         action="append",
@@ -384,39 +660,23 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the command; the exit code."""
+    """Run the command; the exit code (see the parser's epilog)."""
+    from relay.config import ConfigError
+    from relay.lifecycle import EXIT_USAGE
     from relay.logs import configure_logging
 
-    configure_logging(getattr(args, "log_level", "info"))
     try:
-        settings = settings_from_args(args)
-        asyncio.run(_main(settings))
-    except SystemExit as exc:
+        config, settings = resolve_args(args)
+    except ConfigError as exc:
+        print(f"relay serve: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except SystemExit as exc:  # a helper's message (e.g. the sources package missing)
         if isinstance(exc.code, str):
             print(exc.code, file=sys.stderr)
-            return 2
+            return EXIT_USAGE
         raise
-    except KeyboardInterrupt:
-        return 0
-    except SubscriptionError as exc:
-        print(f"relay serve: --tcp: {exc}", file=sys.stderr)
-        return 2
-    except (OSError, ValueError) as exc:
-        print(f"relay serve: {exc}", file=sys.stderr)
-        return 1
-    return 0
-
-
-async def _main(settings: ServeSettings) -> None:
-    task = asyncio.current_task()
-    loop = asyncio.get_running_loop()
-    import signal
-
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        with contextlib.suppress(NotImplementedError, RuntimeError):
-            loop.add_signal_handler(sig, task.cancel if task else (lambda: None))
-    with contextlib.suppress(asyncio.CancelledError):
-        await serve(settings)
+    configure_logging(config.logging.level, config.logging.format)
+    return asyncio.run(daemon(settings, config))
 
 
 def main(argv: Sequence[str] | None = None) -> int:  # pragma: no cover - relay.cli is the entry

@@ -341,6 +341,7 @@ def apply_overrides(
     log_level: str | None = None,
     log_format: str | None = None,
     nats_publish: Sequence[str] | None = None,
+    nats_name: str | None = None,
 ) -> Settings:
     """The settings with command-line flags applied (a flag beats the file; ``--tcp``
     replaces the file's TCP listeners)."""
@@ -375,6 +376,8 @@ def apply_overrides(
             s = msgspec.structs.replace(
                 s, nats=msgspec.structs.replace(s.nats, servers=tuple(nats_publish))
             )
+        if nats_name is not None:
+            s = msgspec.structs.replace(s, nats=msgspec.structs.replace(s.nats, name=nats_name))
         # replace() skips validation: round-trip once so a bad flag fails like bad TOML
         return msgspec.convert(msgspec.to_builtins(s), Settings)
     except msgspec.ValidationError as exc:
