@@ -52,6 +52,8 @@ class NatsServer:
     cluster_port: int | None = None
     routes: tuple[int, ...] = ()
     name: str = "n"
+    extra: tuple[str, ...] = ()
+    """More nats-server arguments (``--auth TOKEN``, ``--tls ...``)."""
     proc: subprocess.Popen[bytes] | None = None
 
     @property
@@ -60,6 +62,7 @@ class NatsServer:
 
     def start(self, timeout: float = 10.0) -> NatsServer:
         args = [self.binary, "-a", "127.0.0.1", "-p", str(self.port), "-n", self.name]
+        args += self.extra
         if self.cluster_port is not None:
             args += ["--cluster_name", "relaytest"]
             args += ["--cluster", f"nats://127.0.0.1:{self.cluster_port}"]
@@ -96,9 +99,12 @@ class NatsServers:
         self.tmp = tmp
         self.started: list[NatsServer] = []
 
-    def server(self, port: int | None = None, *, start: bool = True) -> NatsServer:
+    def server(
+        self, port: int | None = None, *, start: bool = True, extra: tuple[str, ...] = ()
+    ) -> NatsServer:
         n = len(self.started)
-        s = NatsServer(self.binary, port or free_port(), self.tmp / f"nats{n}.log", name=f"n{n}")
+        log = self.tmp / f"nats{n}.log"
+        s = NatsServer(self.binary, port or free_port(), log, name=f"n{n}", extra=extra)
         self.started.append(s)
         return s.start() if start else s
 
