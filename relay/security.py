@@ -58,8 +58,9 @@ class Refusal(Exception):
         self.reason = reason
 
     def as_dict(self) -> dict[str, object]:
-        """The JSON error object a TCP client gets as its one line."""
-        return {"type": "error", "status": self.status, "error": self.reason}
+        """The JSON error object a refused client gets (the TCP line, the HTTP body),
+        shaped like the publishers' other error objects."""
+        return {"type": "error", "status": self.status, "message": self.reason}
 
     def http_body(self) -> bytes:
         """The body of the HTTP error response."""

@@ -58,7 +58,7 @@ def test_a_wrong_or_missing_token_is_refused_with_401(token: str | None, reason:
 
 def test_refusal_renders_for_both_transports() -> None:
     r = Refusal(401, "the access token is not valid")
-    assert r.as_dict() == {"type": "error", "status": 401, "error": r.reason}
+    assert r.as_dict() == {"type": "error", "status": 401, "message": r.reason}
     assert r.http_body().startswith(b"401 Unauthorized: the access token is not valid")
 
 

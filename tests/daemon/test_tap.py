@@ -199,7 +199,7 @@ async def test_tap_negotiated_tcp_sends_options_and_reads_json_lines(tmp_path: P
 async def test_tap_reports_a_tcp_refusal_and_exits_1() -> None:
     async def handler(r: asyncio.StreamReader, w: asyncio.StreamWriter) -> None:
         await r.readline()
-        err = {"type": "error", "status": 401, "error": "the access token is not valid"}
+        err = {"type": "error", "status": 401, "message": "the access token is not valid"}
         w.write(json.dumps(err).encode() + b"\n")
         await w.drain()
         w.close()
