@@ -13,8 +13,8 @@ clock, so ``receipt - t`` is the true latency from the ingest relay's arrival st
 - ``added by the NATS hop``: per frame seen by both, the edge receipt minus the direct
   receipt (paired, so the relays' shared costs cancel). Target: p99 <= 2 ms.
 
-    python -m benchmarks.bench_nats          # 20 s window
-    python -m benchmarks.bench_nats --quick  # 5 s window
+    python -m benchmarks.bench_nats          # 3 runs of 10 s (medians)
+    python -m benchmarks.bench_nats --quick  # 1 run of 5 s
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ import os
 import re
 import shutil
 import socket
+import statistics
 import subprocess
 import sys
 import time
@@ -128,9 +129,7 @@ async def _measure(url: str, window: float, warmup: float) -> list[dict[str, obj
     return rows
 
 
-def run(quick: bool = False) -> list[dict[str, object]]:
-    """Rows: direct and relayed latency, and the hop's added latency (p50/p99, ms)."""
-    window = 5.0 if quick else 20.0
+def _one_run(window: float, warmup: float) -> list[dict[str, object]]:
     binary = shutil.which("nats-server") or "/usr/sbin/nats-server"
     if not os.path.exists(binary):
         return [{"path": "nats-server is not installed: not measured"}]
@@ -149,10 +148,67 @@ def run(quick: bool = False) -> list[dict[str, object]]:
             except OSError:
                 time.sleep(0.05)
         url = f"nats://127.0.0.1:{port}"
-        return asyncio.run(_measure(url, window, 1.0 if quick else 2.0))
+        return asyncio.run(_measure(url, window, warmup))
     finally:
         nats.terminate()
         nats.wait(10)
+
+
+def _cpu_rows(repeats: int) -> list[dict[str, object]]:
+    """The envelope's own cost per 59-bone frame: encode at the ingest relay, decode
+    (with the binary decoder's checks) at the edge; medians of ``repeats``."""
+    from benchmarks.bench_codec import _frames
+    from relay.protocol import relayed
+    from relay.protocol.binary import encode_frame
+
+    frame = _frames(1)[0]
+    raw = encode_frame(frame)
+    data = relayed.encode_entry(frame, raw, 1.0, 1, "binary")
+    reader = relayed.FrameReader()
+    n = 2000
+    out = []
+
+    def encode() -> object:
+        return relayed.encode_entry(frame, raw, 1.0, 1, "binary")
+
+    def decode() -> object:
+        return reader.read(data)
+
+    for name, fn in (
+        ("envelope encode (ingest), us/frame", encode),
+        ("envelope decode + frame check (edge), us/frame", decode),
+    ):
+        runs = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            for _ in range(n):
+                fn()
+            runs.append(1e6 * (time.perf_counter() - t0) / n)
+        out.append({"path": name, "median_us": round(statistics.median(runs), 2)})
+    return out
+
+
+def run(quick: bool = False) -> list[dict[str, object]]:
+    """Rows: direct and relayed latency and the hop's added latency (p50/p99 in ms,
+    medians over the runs), then the envelope's CPU cost."""
+    repeats = 1 if quick else 3
+    window = 5.0 if quick else 10.0
+    runs = [_one_run(window, 1.0 if quick else 2.0) for _ in range(repeats)]
+    rows: list[dict[str, object]] = []
+    for i, first in enumerate(runs[0]):
+        if "p99_ms" not in first:
+            rows.append(first)
+            continue
+        row = dict(first)
+        for key in ("p50_ms", "p99_ms", "max_ms"):
+            values = [float(r[i][key]) for r in runs if r[i].get(key) is not None]  # type: ignore[arg-type]
+            row[key] = round(statistics.median(values), 3) if values else None
+        row["frames"] = sum(int(r[i]["frames"]) for r in runs)  # type: ignore[call-overload]
+        row["runs"] = len(runs)
+        if "met" in row:
+            row["met"] = row["p99_ms"] is not None and float(row["p99_ms"]) <= TARGET_P99_MS  # type: ignore[arg-type]
+        rows.append(row)
+    return rows + _cpu_rows(5 if quick else 9)
 
 
 def main(argv: list[str] | None = None) -> int:
