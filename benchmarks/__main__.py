@@ -87,9 +87,9 @@ def print_points(points: Sequence[Point]) -> None:
     print("\n## Fan-out at 120 Hz, 59-bone frames\n")
     print(
         "| scenario | target | N | p50 ms | p99 ms | p99.9 ms | delivered | dropped in-band "
-        "| target CPU % | us/msg | VmHWM MB | loadgen CPU % | bytes/msg | ok |"
+        "| target CPU % | us/msg | VmHWM MB | loadgen CPU % | bytes/msg | frames/s | ok |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for p in points:
         r = p.result
         if "error" in r:
@@ -105,7 +105,8 @@ def print_points(points: Sequence[Point]) -> None:
             f"{fmt(100 * delivered if delivered is not None else None, 2)}% | "
             f"{r.get('dropped_in_band')} | {fmt(r.get('target_cpu_pct'), 1)} | "
             f"{fmt(r.get('target_us_per_msg'))} | {fmt(r.get('vmhwm_mb'), 1)} | "
-            f"{fmt(r.get('loadgen_cpu_pct'), 1)} | {mean_b} | {'yes' if p.ok else 'no'} |"
+            f"{fmt(r.get('loadgen_cpu_pct'), 1)} | {mean_b} | {fmt(r.get('source_hz'), 1)} | "
+            f"{'yes' if p.ok else 'no'} |"
         )
 
 
@@ -360,7 +361,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                         if v not in refused_t or v.startswith("format=binary")
                     )
                     for v, w in refused_t.items():
-                        notes.append(f"relay TCP refuses {v} ({w}): left out of the TCP mix")
+                        notes.append(
+                            f"relay TCP refuses {v} ({w}): "
+                            "binary native takes its slot in the TCP mix"
+                        )
         out["mix"] = list(mix)
         out["tcp_mix"] = list(tcp_mix)
 
@@ -389,7 +393,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                     ns=seq,
                     warmup=warmup,
                     window=window,
-                    must_reach=0 if name in ("naive", "wirelimit-py") else must,
+                    # the figures at 1,000 are on the WebSocket mix
+                    must_reach=must
+                    if scenario == "ws-mix12" and name in ("relay", "wirelimit-c")
+                    else 0,
                 )
 
         if enabled("slow-subscriber") and "relay" in targets:

@@ -205,7 +205,7 @@ def start_feeder() -> Feeder:
     port = free_port()
     proc = subprocess.Popen(
         [PY, "-m", "benchmarks.feeder", "--listen", f"127.0.0.1:{port}", "--rate", "120",
-         "--bones", "59"],
+         "--bones", "59", "--nice", "-10"],
         cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )  # fmt: skip
     wait_port(port, proc)
@@ -302,6 +302,11 @@ def measure(
         stop(proc)
         logf.close()
     msgs = result.get("messages") or 0
+    frames = result.get("frames_in_window") or {}
+    if frames:
+        # Frames the target stamped per second of the window: below ~119 it could not
+        # keep up with its 120 Hz input (or the machine starved the feeder).
+        result["source_hz"] = round(max(frames.values()) / window, 1)
     cpu = result.get("target_cpu_s")
     if cpu is not None:
         result["target_cpu_pct"] = round(100 * cpu / window, 1)

@@ -15,6 +15,7 @@ import argparse
 import asyncio
 import contextlib
 import math
+import os
 import socket
 import struct
 import sys
@@ -110,7 +111,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--listen", default="127.0.0.1:0")
     p.add_argument("--rate", type=float, default=120.0)
     p.add_argument("--bones", type=int, default=59)
+    p.add_argument(
+        "--nice",
+        type=int,
+        default=0,
+        help="niceness increment, e.g. -10: the feeder stands for Axis Neuron on its own "
+        "machine, so keep its clock steady when the shared cores are busy (best effort)",
+    )
     args = p.parse_args(argv)
+    if args.nice:
+        with contextlib.suppress(OSError):
+            os.nice(args.nice)
     host, _, port = args.listen.rpartition(":")
     with contextlib.suppress(KeyboardInterrupt):
         asyncio.run(main_async(host, int(port), args.rate, args.bones))

@@ -51,8 +51,11 @@ def templates() -> dict[str, tuple[bytes, int, str, int]]:
     kind (``json``: 17 ASCII digits ``%.6f``; ``msgpack``: a big-endian float64), and the
     offset of ``seq`` (``json``: 7 digits, 1000000 + frame % 9000000; ``msgpack``: a
     big-endian u32 after ``0xce``)."""
-    rng = np.random.default_rng(3)
-    data = (rng.normal(size=(59, 16)) * 0.5).astype(np.float32)
+    from benchmarks.feeder import make_frames
+
+    # The feeder's own first frame, so the sizes match what the relay renders from it.
+    floats = np.frombuffer(bytes(make_frames(59, 1)[0]), dtype="<f4", offset=64)
+    data = np.concatenate([floats[: 21 * 16], floats[21 * 16 + 2 :]]).reshape(59, 16)
     msg: dict[str, object] = {
         "type": "frame",
         "seq": 1234567,
