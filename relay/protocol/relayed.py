@@ -210,6 +210,11 @@ class FrameReader:
 
     def read(self, data: bytes) -> tuple[Relayed, Frame]:
         env = decode(data)
+        return env, self.frame(env)
+
+    def frame(self, env: Relayed) -> Frame:
+        """The frame of an envelope :func:`decode` accepted (``EnvelopeError`` if the
+        bytes are not one whole frame of its avatar)."""
         if env.carrier is not None:
             binary = env.carrier
         elif env.wire == "binary":
@@ -219,7 +224,7 @@ class FrameReader:
         frame = self._decode(binary, env.placement)
         if frame.avatar != env.avatar:
             raise EnvelopeError(f"frame of avatar {frame.avatar} in an envelope of {env.avatar}")
-        return env, frame
+        return frame
 
     def _decode(self, binary: bytes, placement: ContactPlacement) -> Frame:
         dec = self._decoders.get(placement)

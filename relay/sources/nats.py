@@ -286,16 +286,20 @@ class NatsSource(Source):
         try:
             if not subject.endswith(".calc"):
                 raise relayed.EnvelopeError(f"subject {subject!r} is not a frame subject")
-            env, frame = self._reader.read(data)
+            env = relayed.decode(data)
+            if self.avatar is not None and env.avatar != self.avatar:
+                return
+            # Late frames are skipped before the costly part (the frame's decoding), so
+            # that a relay that fell behind catches up fast.
+            if self.max_lag and self._late(env.t):
+                self.received += 1
+                self.late_dropped += 1
+                return
+            frame = self._reader.frame(env)
         except relayed.EnvelopeError as exc:
             self._bad(subject, exc)
             return
-        if self.avatar is not None and env.avatar != self.avatar:
-            return
         self.received += 1
-        if self.max_lag and self._late(env.t):
-            self.late_dropped += 1
-            return
         expected = self._next_seq.get(env.avatar)
         if expected is not None and env.seq > expected:
             self.gaps += env.seq - expected
