@@ -53,24 +53,30 @@ def run_micro(quick: bool) -> tuple[list[dict[str, object]], list[str]]:
             continue
         try:
             for row in mod.run(quick=quick):
-                rows.append({"benchmark": name, **row})
+                rows.append({"module": name, **row})
         except Exception as exc:  # a broken micro-benchmark must not hide the others
             notes.append(f"benchmarks/{name}.py: failed: {type(exc).__name__}: {exc}")
     return rows, notes
 
 
 def print_micro(rows: Sequence[dict[str, object]], notes: Sequence[str]) -> None:
-    print("\n## Micro-benchmarks (codec, coordinates)\n")
-    if rows:
+    print("\n## Micro-benchmarks (codec, coordinates)")
+    for module in MICRO:
+        mine = [r for r in rows if r.get("module") == module]
+        if not mine:
+            continue
         keys: list[str] = []
-        for r in rows:
+        for r in mine:
             for k in r:
-                if k not in keys:
+                if k not in keys and k != "module":
                     keys.append(k)
+        print(f"\n`benchmarks/{module}.py`\n")
         print("| " + " | ".join(keys) + " |")
         print("|" + "---|" * len(keys))
-        for r in rows:
+        for r in mine:
             print("| " + " | ".join(str(r.get(k, "")) for k in keys) + " |")
+    if notes:
+        print()
     for n in notes:
         print(f"- {n}")
 
@@ -328,7 +334,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         mix: tuple[str, ...] = MIX12
         tcp_mix: tuple[str, ...] = TCP_MIX
-        if "relay" in targets:
+        fanning = any(
+            enabled(sc)
+            for sc in ("ws-mix12", "ws-identical", "tcp-identical", "tcp-mix8", "slow-subscriber")
+        ) or (args.soak and enabled("soak"))
+        if "relay" in targets and fanning:
             accepted = fanout.probe(targets["relay"], feeder, "ws", MIX12)
             refused = {v: why for v, why in accepted.items() if why != "ok"}
             out["relay_refused_variants"] = refused
@@ -442,8 +452,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"nproc {m['nproc']}, Python {m['python']}, {m['platform']}")
     if micro_rows or enabled("micro"):
         print_micro(micro_rows, [n for n in notes if n.startswith("benchmarks/")])
-    print_points(points)
-    print_summary(summary)
+    if points:
+        print_points(points)
+        print_summary(summary)
     other = [n for n in notes if not n.startswith("benchmarks/")]
     if other:
         print("\n## Notes\n")
