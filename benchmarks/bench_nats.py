@@ -11,7 +11,9 @@ clock, so ``receipt - t`` is the true latency from the ingest relay's arrival st
 - ``via NATS and the edge``: arrival at the ingest relay -> NATS -> edge relay -> its
   WebSocket subscriber;
 - ``added by the NATS hop``: per frame seen by both, the edge receipt minus the direct
-  receipt (paired, so the relays' shared costs cancel). Target: p99 <= 2 ms.
+  receipt (paired, so the relays' shared costs cancel). Target: p99 <= 2 ms;
+- ``reference``: the same message size and rate through bare nats-py between two
+  processes, in the same run: the floor this machine (and its load) allows.
 
     python -m benchmarks.bench_nats          # 3 runs of 10 s (medians)
     python -m benchmarks.bench_nats --quick  # 1 run of 5 s
@@ -20,12 +22,14 @@ clock, so ``receipt - t`` is the true latency from the ingest relay's arrival st
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import os
 import re
 import shutil
 import socket
 import statistics
+import struct
 import subprocess
 import sys
 import time
@@ -129,6 +133,53 @@ async def _measure(url: str, window: float, warmup: float) -> list[dict[str, obj
     return rows
 
 
+async def _floor_sub(url: str, n: int) -> None:
+    """Reference: a bare nats-py subscriber; prints the latencies (ms) as JSON."""
+    import nats
+
+    nc = await nats.connect(url)
+    lat: list[float] = []
+    done = asyncio.Event()
+
+    async def cb(msg: Any) -> None:
+        lat.append(1000 * (time.time() - struct.unpack_from("<d", msg.data)[0]))
+        if len(lat) >= n:
+            done.set()
+
+    await nc.subscribe("bench.floor", cb=cb)
+    await nc.flush()
+    print("ready", flush=True)
+    with contextlib.suppress(TimeoutError):
+        await asyncio.wait_for(done.wait(), n / 120 + 20)
+    await nc.close()
+    print(json.dumps(lat), flush=True)
+
+
+async def _floor(url: str, window: float) -> list[float]:
+    """Reference: the same frame size through bare nats-py (another process) at 120 Hz."""
+    import nats
+
+    n = int(window * 120)
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "benchmarks.bench_nats", "--floor-sub", url, str(n),
+        stdout=asyncio.subprocess.PIPE, cwd=ROOT,
+    )  # fmt: skip
+    assert proc.stdout is not None
+    await asyncio.wait_for(proc.stdout.readline(), 30)
+    nc = await nats.connect(url)
+    payload = bytes(3880 - 8)
+    loop = asyncio.get_running_loop()
+    start = loop.time()
+    for i in range(n):
+        await nc.publish("bench.floor", struct.pack("<d", time.time()) + payload)
+        await asyncio.sleep(max(0.0, start + (i + 1) / 120 - loop.time()))
+    await nc.flush()
+    await nc.close()
+    out, _ = await asyncio.wait_for(proc.communicate(), 30)
+    values: list[float] = json.loads(out.decode().strip().splitlines()[-1])
+    return values
+
+
 def _one_run(window: float, warmup: float) -> list[dict[str, object]]:
     binary = shutil.which("nats-server") or "/usr/sbin/nats-server"
     if not os.path.exists(binary):
@@ -148,7 +199,18 @@ def _one_run(window: float, warmup: float) -> list[dict[str, object]]:
             except OSError:
                 time.sleep(0.05)
         url = f"nats://127.0.0.1:{port}"
-        return asyncio.run(_measure(url, window, warmup))
+        rows = asyncio.run(_measure(url, window, warmup))
+        floor = asyncio.run(_floor(url, window))
+        rows.append(
+            {
+                "path": "reference: bare nats-py hop, same size (2 processes)",
+                "frames": len(floor),
+                "p50_ms": round(_pct(floor, 0.5), 3),
+                "p99_ms": round(_pct(floor, 0.99), 3),
+                "max_ms": round(max(floor), 3) if floor else None,
+            }
+        )
+        return rows
     finally:
         nats.terminate()
         nats.wait(10)
@@ -213,6 +275,9 @@ def run(quick: bool = False) -> list[dict[str, object]]:
 
 def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
+    if args and args[0] == "--floor-sub":
+        asyncio.run(_floor_sub(args[1], int(args[2])))
+        return 0
     rows = run(quick="--quick" in args)
     keys: list[str] = []
     for r in rows:
