@@ -61,8 +61,9 @@ class SubscriberSink(Protocol):
 
     ``write`` is only called right after ``can_write()`` returned True for frames, and at
     any time for small control messages (it must then drop the bytes silently if the
-    connection is gone). Optional attributes: ``framing`` (a :class:`formats.Framing`,
-    default: raw payloads), ``peer`` (a string for /api/status), and
+    connection is gone). Optional attributes: ``write_unchecked`` (a cheaper write the
+    hub calls only right after ``can_write()`` returned True, for frames), ``framing``
+    (a :class:`formats.Framing`, default: raw payloads), ``peer`` (a string for /api/status), and
     ``request_catch_up()`` (called when a sequential subscriber fell behind: the
     publisher then calls :meth:`Hub.catch_up` whenever the transport drains; without it
     the hub catches up on the next frames itself), and ``is_gone() -> bool`` (the
@@ -427,7 +428,7 @@ class Hub:
             data = cache[key]
             if data is not None:
                 try:
-                    rec.write(data)
+                    rec.sink.write(data)  # the checked write: any time, any state
                 except Exception:
                     logger.debug("status write to subscriber %d failed", rec.id, exc_info=True)
 
@@ -488,7 +489,7 @@ class Hub:
             group=group,
             since=self._now(),
             peer=str(getattr(sink, "peer", "")),
-            write=sink.write,
+            write=getattr(sink, "write_unchecked", None) or sink.write,
             can_write=sink.can_write,
             catch_up_hook=getattr(sink, "request_catch_up", None),
             gone=getattr(sink, "is_gone", None),

@@ -27,7 +27,7 @@ import asyncio
 import logging
 import socket
 import ssl as ssl_module
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 
 import orjson
 
@@ -39,6 +39,10 @@ from relay.subscription import Subscription, SubscriptionError
 logger = logging.getLogger(__name__)
 
 DEFAULT_WRITE_LIMIT = 256 * 1024
+
+
+def _always() -> bool:
+    return True
 
 
 def _error_line(message: Mapping[str, object]) -> bytes:
@@ -73,11 +77,19 @@ class _TcpSubscriber(asyncio.Protocol):
         self._buffer = bytearray()
         self._timer: asyncio.TimerHandle | None = None
         self._again: asyncio.Handle | None = None
+        self._closing: Callable[[], bool] = _always
 
     # -- the hub's sink ------------------------------------------------------------------
 
     def can_write(self) -> bool:
-        return self._writable
+        """Connected, not closing, and the transport's buffer under its bound (the
+        flow-control callbacks keep ``_writable``)."""
+        return self._writable and not self._closing()
+
+    def write_unchecked(self, data: bytes) -> None:
+        """The hub's frame write, right after ``can_write()`` (set to the transport's
+        own ``write`` once connected)."""
+        self.write(data)
 
     def write(self, data: bytes) -> None:
         transport = self.transport
@@ -106,6 +118,8 @@ class _TcpSubscriber(asyncio.Protocol):
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         assert isinstance(transport, asyncio.Transport)
         self.transport = transport
+        self.write_unchecked = transport.write  # type: ignore[method-assign]
+        self._closing = transport.is_closing
         peername = transport.get_extra_info("peername")
         self.peer = ":".join(str(p) for p in peername[:2]) if peername else "?"
         listener = self.listener

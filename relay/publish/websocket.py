@@ -72,6 +72,7 @@ class WebSocketSink:
         "close_request",
         "ended",
         "peer",
+        "write_unchecked",
     )
 
     def __init__(self, conn: ServerConnection, limit: int, peer: str) -> None:
@@ -84,6 +85,9 @@ class WebSocketSink:
         self.catch_up_wanted = asyncio.Event()
         self.ended = asyncio.Event()
         self.close_request: tuple[int, str] | None = None
+        self.write_unchecked = self._transport.write
+        """For frames, right after ``can_write()`` said yes (the hub's inner loop): the
+        transport's own write, one Python call less per subscriber and frame."""
 
     def can_write(self) -> bool:
         """Open, no fragmented message in progress, transport buffer under its bound.
@@ -92,11 +96,20 @@ class WebSocketSink:
         ``write_limit`` is this sink's bound, so the transport calls ``pause_writing``
         as soon as its buffer goes above it (and ``resume_writing`` below a quarter)."""
         conn = self._conn
-        return not conn.paused and conn.send_in_progress is None and self._protocol.state is OPEN
+        return (
+            not conn.paused
+            and conn.send_in_progress is None
+            and self._protocol.state is OPEN
+            and not self._closing()
+        )
 
     def write(self, data: bytes) -> None:
         """Write one whole, prebuilt frame (dropped if the connection is not open)."""
-        if self._protocol.state is OPEN and self._conn.send_in_progress is None:
+        if (
+            self._protocol.state is OPEN
+            and self._conn.send_in_progress is None
+            and not self._closing()
+        ):
             self._transport.write(data)
 
     def is_gone(self) -> bool:
