@@ -306,6 +306,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         out["micro"] = micro_rows
         notes.extend(micro_notes)
 
+    cost_rows: list[dict[str, object]] = []
+    if enabled("costs"):
+        print("timing the relay's own per-frame work ...", file=sys.stderr, flush=True)
+        try:
+            cost_rows = fanout.relay_costs(quick)
+        except Exception as exc:  # the relay's modules changing under us must not stop the run
+            notes.append(f"relay costs: failed: {type(exc).__name__}: {exc}")
+        out["relay_costs"] = cost_rows
+
     ns = tuple(int(x) for x in args.ns.split(",")) if args.ns else ((5, 20) if quick else NS)
     naive_ns = (2, 5) if quick else NAIVE_NS
     window = args.window or (2.0 if quick else 6.0)
@@ -452,6 +461,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"nproc {m['nproc']}, Python {m['python']}, {m['platform']}")
     if micro_rows or enabled("micro"):
         print_micro(micro_rows, [n for n in notes if n.startswith("benchmarks/")])
+    if cost_rows:
+        print("\n## The relay's own work, in process (median us)\n")
+        print("| work | us |")
+        print("|---|---|")
+        for row in cost_rows:
+            print(f"| {row['work']} | {row['us']} |")
     if points:
         print_points(points)
         print_summary(summary)

@@ -461,3 +461,115 @@ def prepare() -> None:
     WORK.mkdir(parents=True, exist_ok=True)
     for f in WORK.glob("*.log"):
         f.unlink()
+
+
+def relay_costs(quick: bool = False) -> list[dict[str, object]]:
+    """What the relay's own per-frame and per-message work costs, in this process, with
+    its own functions on the feeder's frames (median of repeats, microseconds): where the
+    fan-out's CPU goes besides the kernel's send."""
+    import asyncio
+    import statistics
+    import timeit
+
+    from benchmarks.feeder import make_frames
+    from relay.coords import Converter, Export, parse_contract
+    from relay.formats import render, websocket_frame
+    from relay.model import FIELD_NAMES
+    from relay.protocol.binary import BinaryDecoder
+    from relay.skeleton import get_skeleton
+
+    raw = bytes(make_frames(59, 1)[0])
+    number = 50 if quick else 400
+    rows: list[dict[str, object]] = []
+
+    def us(fn: Callable[[], object]) -> float:
+        runs = timeit.repeat(fn, number=number, repeat=3 if quick else 7)
+        return round(statistics.median(runs) / number * 1e6, 2)
+
+    dec = BinaryDecoder()
+
+    def decode() -> object:
+        dec.receive_data(raw)
+        return dec.events_received()
+
+    rows.append({"work": "decode one 59-bone binary frame (BinaryDecoder)", "us": us(decode)})
+    dec.receive_data(raw)
+    frame = next(e.frame for e in dec.events_received() if hasattr(e, "frame"))
+    skeleton = get_skeleton("axis-neuron", 59)
+    for coords in CONTRACTS:
+        contract = parse_contract({"coords": coords})
+        conv = Converter(contract, Export(), skeleton)
+        rows.append(
+            {"work": f"convert ({coords})", "us": us(lambda c=conv: c.convert(frame.data))}
+        )
+        converted = conv.convert(frame.data)
+        for fmt in ("json", "msgpack"):
+            variant = (fmt, contract, None, FIELD_NAMES)
+
+            def do(variant: Any = variant, converted: Any = converted) -> object:
+                return render(variant, seq=1, frame=frame, raw=raw, wire="binary",
+                              t=1.7e9, state="live", converted=converted)  # fmt: skip
+
+            payload = render(variant, seq=1, frame=frame, raw=raw, wire="binary", t=1.7e9,
+                             state="live", converted=converted)  # fmt: skip
+            rows.append({"work": f"render {fmt} ({coords}), {len(payload.data)} B", "us": us(do)})
+    rows.append({
+        "work": "frame for WebSocket (websocket_frame, 9.5 KB)",
+        "us": us(lambda: websocket_frame(b"x" * 9500, True)),
+    })  # fmt: skip
+
+    # Per message: the kernel's send of the same bytes to a loopback TCP socket drained by
+    # another thread (thread CPU time of the sender only: on loopback it includes the
+    # receiving side's TCP processing, as it does for the relay), and asyncio's
+    # transport.write() around it.
+    import threading
+
+    payload = b"x" * 9500
+    n = 300 if quick else 3000
+    lst = socket.socket()
+    lst.bind(("127.0.0.1", 0))
+    lst.listen(1)
+    tx = socket.create_connection(lst.getsockname())
+    rx, _ = lst.accept()
+    lst.close()
+
+    def drain() -> None:
+        while rx.recv(1 << 20):
+            pass
+
+    th = threading.Thread(target=drain, daemon=True)
+    th.start()
+
+    def send_cost() -> float:
+        best = float("inf")
+        for _ in range(5):
+            c0 = time.thread_time()
+            for _ in range(n):
+                tx.send(payload)
+            best = min(best, (time.thread_time() - c0) / n * 1e6)
+            time.sleep(0.02)
+        return best
+
+    async def write_cost() -> float:
+        loop = asyncio.get_running_loop()
+        tr, _ = await loop.create_connection(asyncio.Protocol, sock=tx)
+        best = float("inf")
+        for _ in range(5):
+            c0 = time.thread_time()
+            for _ in range(n):
+                tr.write(payload)  # type: ignore[attr-defined]
+            best = min(best, (time.thread_time() - c0) / n * 1e6)
+            for _ in range(200):  # let the reader drain it before the next round
+                if not tr.get_write_buffer_size():  # type: ignore[attr-defined]
+                    break
+                await asyncio.sleep(0.01)
+        tr.close()
+        return best
+
+    rows.append({"work": "socket.send 9.5 KB to loopback (kernel, per message)",
+                 "us": round(send_cost(), 2)})  # fmt: skip
+    rows.append({"work": "transport.write 9.5 KB to loopback (asyncio + kernel)",
+                 "us": round(asyncio.run(write_cost()), 2)})  # fmt: skip
+    rx.close()
+    th.join(2)
+    return rows
