@@ -875,6 +875,15 @@ class Hub:
         for rec in list(self._subscribers.values()):
             since = rec.blocked_since
             if since is not None and rec.state != CLEAN and now - since > self.stall_after:
+                try:
+                    writable = rec.can_write()
+                except Exception:
+                    writable = False
+                if writable:
+                    # It drained while no frame came to prove it: not stuck. The next
+                    # frame (or the catch-up) takes it back.
+                    rec.blocked_since = None
+                    continue
                 logger.warning(
                     "subscriber %d (%s) stalled for %.1f s: closing it",
                     rec.id,

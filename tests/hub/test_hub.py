@@ -416,3 +416,17 @@ def test_several_closing_at_once_beside_a_slow_one() -> None:
     assert [(m["seq"], m["dropped"]) for m in _frames(slow)] == [(0, 0), (2, 1)]
     assert len(hub.subscribers()) == 1
     assert hub.statistics()["groups"] == 1
+
+
+def test_a_subscriber_that_drained_while_the_source_stalled_is_not_closed() -> None:
+    hub, clock = _hub(stall_after=1.0)
+    sink = MemorySink()
+    hub.subscribe(hub.parse(""), sink)
+    _publish(hub, clock, 0)
+    sink.writable = False
+    _publish(hub, clock, 1)  # missed: skipping since now
+    sink.writable = True  # it drains, but the source has stopped
+    assert hub.check_stalls(clock.now + 5.0) == []
+    assert sink.closed is None
+    _publish(hub, clock, 700)
+    assert [(m["seq"], m["dropped"]) for m in _frames(sink)] == [(0, 0), (2, 1)]
