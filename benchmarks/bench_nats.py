@@ -265,7 +265,9 @@ def run(quick: bool = False) -> list[dict[str, object]]:
         for key in ("p50_ms", "p99_ms", "max_ms"):
             values = [float(r[i][key]) for r in runs if r[i].get(key) is not None]  # type: ignore[arg-type]
             row[key] = round(statistics.median(values), 3) if values else None
-        row["frames"] = sum(int(r[i]["frames"]) for r in runs)  # type: ignore[call-overload]
+        for key in ("frames", "expected", "missing"):
+            if key in row:
+                row[key] = sum(int(r[i][key]) for r in runs)  # type: ignore[call-overload]
         row["runs"] = len(runs)
         if "met" in row:
             row["met"] = row["p99_ms"] is not None and float(row["p99_ms"]) <= TARGET_P99_MS  # type: ignore[arg-type]
