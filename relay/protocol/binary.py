@@ -509,10 +509,8 @@ class BinaryDecoder:
         count = layout.count
         block = np.frombuffer(buf, "<f4", k * (16 + count), run[0][0])
         pay = block.reshape(k, 16 + count)[:, 16:]
-        # section 3 / performance.md: every float finite (a float64 sum is finite iff all
-        # terms are: float32 values cannot overflow it) and unit quaternions.
-        with np.errstate(invalid="ignore", over="ignore"):
-            finite = np.isfinite(np.add.reduce(pay, axis=1, dtype=np.float64))
+        # section 3 / performance.md: every float finite, and unit quaternions.
+        finite = np.isfinite(pay).all(axis=1)
         placements: list[ContactPlacement]
         if not layout.has_placement or self._placement is not None:
             placement: ContactPlacement = self._placement or "after-body"
