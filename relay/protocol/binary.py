@@ -571,10 +571,15 @@ class BinaryDecoder:
         f0, f1, f2, f3, f4, f5, f6, f7, f8, f9, f10 = fset
         e0, e1 = eset
         after = bodies.get("after-body") if layout.has_placement else None
-        contacts_a = pay[:, layout.contact_at["after-body"] : layout.contact_at["after-body"] + 2]
-        contacts_e = pay[:, layout.contact_at["end"] : layout.contact_at["end"] + 2]
-        ca: list[list[float]] = contacts_a.tolist() if layout.has_placement else []
-        ce: list[list[float]] = contacts_e.tolist()
+        k = len(run)
+        ca: list[list[float]] = []
+        ce: list[list[float]] = []
+        if after is not None:
+            at = layout.contact_at["after-body"]
+            ca = pay[:k, at : at + 2].tolist()
+        if after is None or "end" in placements:
+            at = layout.contact_at["end"]
+            ce = pay[:k, at : at + 2].tolist()
         for i, (p, h) in enumerate(run):
             raw = buf[p : p + flen]
             placement = placements[i]
