@@ -108,6 +108,7 @@ class NatsSource(Source):
         self._lag_second = -1
         self._lag_min = 0.0
         self._lag_mins: deque[float] = deque(maxlen=LAG_WINDOW)
+        self._clock_warned = False
         self.status_received = 0
         self.gaps = 0
         """Frames missing upstream: jumps in an avatar's ``seq`` (dropped before NATS or
@@ -291,7 +292,7 @@ class NatsSource(Source):
                 return
             # Late frames are skipped before the costly part (the frame's decoding), so
             # that a relay that fell behind catches up fast.
-            if self.max_lag and self._late(env.t):
+            if self._late(env.t):
                 self.received += 1
                 self.late_dropped += 1
                 return
@@ -315,10 +316,13 @@ class NatsSource(Source):
         if second != self._lag_second:
             if self._lag_second >= 0:
                 self._lag_mins.append(self._lag_min)
+                self._check_clocks()
             self._lag_second = second
             self._lag_min = delay
         elif delay < self._lag_min:
             self._lag_min = delay
+        if not self.max_lag:
+            return False
         base = min(self._lag_min, *self._lag_mins) if self._lag_mins else self._lag_min
         if delay - base <= self.max_lag:
             return False
@@ -330,6 +334,31 @@ class NatsSource(Source):
                 1000 * (delay - base),
             )
         return True
+
+    @property
+    def delay_min(self) -> float | None:
+        """The smallest recent delay from the ingest relay's stamp to this relay's
+        clock (seconds): transit time plus the offset between the two hosts' clocks."""
+        if not self._lag_mins:
+            return None
+        return min(self._lag_mins)
+
+    def _check_clocks(self) -> None:
+        """Warn once when the hosts' clocks clearly disagree: ``t`` is the ingest relay's
+        stamp, and this relay's stale check and latency figures compare it with its own
+        clock."""
+        delay = self.delay_min
+        if self._clock_warned or delay is None or len(self._lag_mins) < 3:
+            return
+        if delay > 0.2 or delay < -0.02:
+            self._clock_warned = True
+            logger.warning(
+                "nats source %s: frames arrive %+.3f s after their stamps by this host's "
+                "clock: the two hosts' clocks differ (synchronise them, e.g. with NTP); "
+                "until then staleness and latency figures here are off by that much",
+                self.subject,
+                delay,
+            )
 
     def _status(self, sink: IngestSink, data: bytes) -> None:
         try:
@@ -395,6 +424,7 @@ class NatsSource(Source):
                 "slow_consumer_dropped": self.slow_consumer_dropped,
                 "late_dropped": self.late_dropped,
                 "max_lag": self.max_lag,
+                "delay_min_s": self.delay_min,
                 "pending": self._sub.pending_msgs if self._sub is not None else 0,
                 "pending_limit": self.pending,
                 "gaps": self.gaps,
