@@ -399,24 +399,20 @@ def main(argv: Sequence[str] | None = None) -> int:
             if not enabled(scenario):
                 continue
             print(f"{scenario} ({len(variants)} variants)", file=sys.stderr, flush=True)
-            for name in names:
-                if name not in targets or transport not in targets[name].transports:
-                    continue
-                seq = naive_ns if name == "naive" else ns
-                points += fanout.escalate(
+            runs = [
+                (
                     targets[name],
-                    feeder,
-                    scenario,
-                    transport=transport,
-                    variants=variants,
-                    ns=seq,
-                    warmup=warmup,
-                    window=window,
+                    naive_ns if name == "naive" else ns,
                     # the figures at 1,000 are on the WebSocket mix
-                    must_reach=must
-                    if scenario == "ws-mix12" and name in ("relay", "wirelimit-c")
-                    else 0,
+                    must if scenario == "ws-mix12" and name in ("relay", "wirelimit-c") else 0,
                 )
+                for name in names
+                if name in targets and transport in targets[name].transports
+            ]
+            points += fanout.escalate_together(
+                runs, feeder, scenario, transport=transport, variants=variants,
+                warmup=warmup, window=window,
+            )  # fmt: skip
 
         if enabled("slow-subscriber") and "relay" in targets:
             n = 10 if quick else 500

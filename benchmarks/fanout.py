@@ -440,6 +440,37 @@ def escalate(
     return points
 
 
+def escalate_together(
+    runs: Sequence[tuple[Target, Sequence[int], int]],
+    feeder: Feeder,
+    scenario: str,
+    *,
+    transport: str,
+    variants: tuple[str, ...],
+    warmup: float,
+    window: float,
+) -> list[Point]:
+    """Like :func:`escalate` for several targets ``(target, ns, must_reach)``, interleaved:
+    at each N every target still escalating is measured one after the other, so that
+    the figures compared side by side are taken minutes apart at most."""
+    points: list[Point] = []
+    fails = {t.name: 0 for t, _, _ in runs}
+    done: set[str] = set()
+    for n in sorted({n for _, ns, _ in runs for n in ns}):
+        for target, ns, must_reach in runs:
+            if target.name in done or n not in ns:
+                continue
+            p = Point(scenario, target.name, transport, variants, n)
+            log(f"  {scenario:<14} {target.name:<13} {transport:<3} N={n:<5} ...")
+            measure(target, feeder, p, warmup=warmup, window=window)
+            log(f"    -> {short(p)}")
+            points.append(p)
+            fails[target.name] = 0 if p.ok else fails[target.name] + 1
+            if n >= must_reach and (p.clearly_past or fails[target.name] >= 2):
+                done.add(target.name)
+    return points
+
+
 def short(p: Point) -> str:
     r = p.result
     if "error" in r:
@@ -468,6 +499,7 @@ def relay_costs(quick: bool = False) -> list[dict[str, object]]:
     its own functions on the feeder's frames (median of repeats, microseconds): where the
     fan-out's CPU goes besides the kernel's send."""
     import asyncio
+    import functools
     import statistics
     import timeit
 
@@ -500,7 +532,7 @@ def relay_costs(quick: bool = False) -> list[dict[str, object]]:
         contract = parse_contract({"coords": coords})
         conv = Converter(contract, Export(), skeleton)
         rows.append(
-            {"work": f"convert ({coords})", "us": us(lambda c=conv: c.convert(frame.data))}
+            {"work": f"convert ({coords})", "us": us(functools.partial(conv.convert, frame.data))}
         )
         converted = conv.convert(frame.data)
         for fmt in ("json", "msgpack"):
@@ -524,7 +556,7 @@ def relay_costs(quick: bool = False) -> list[dict[str, object]]:
     # transport.write() around it.
     import threading
 
-    payload = b"x" * 9500
+    message = b"x" * 9500
     n = 300 if quick else 3000
     lst = socket.socket()
     lst.bind(("127.0.0.1", 0))
@@ -545,7 +577,7 @@ def relay_costs(quick: bool = False) -> list[dict[str, object]]:
         for _ in range(5):
             c0 = time.thread_time()
             for _ in range(n):
-                tx.send(payload)
+                tx.send(message)
             best = min(best, (time.thread_time() - c0) / n * 1e6)
             time.sleep(0.02)
         return best
@@ -557,10 +589,10 @@ def relay_costs(quick: bool = False) -> list[dict[str, object]]:
         for _ in range(5):
             c0 = time.thread_time()
             for _ in range(n):
-                tr.write(payload)  # type: ignore[attr-defined]
+                tr.write(message)
             best = min(best, (time.thread_time() - c0) / n * 1e6)
             for _ in range(200):  # let the reader drain it before the next round
-                if not tr.get_write_buffer_size():  # type: ignore[attr-defined]
+                if not tr.get_write_buffer_size():
                     break
                 await asyncio.sleep(0.01)
         tr.close()

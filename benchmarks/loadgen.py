@@ -338,8 +338,9 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
         stamps = domains[v.fmt]
         async with sem:
             for attempt in range(1 if args.probe else 3):
+                proto: Conn | None = None
                 try:
-                    _, proto = await asyncio.wait_for(
+                    _, made = await asyncio.wait_for(
                         loop.create_connection(
                             lambda: Conn(
                                 mode,
@@ -355,13 +356,20 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
                         ),
                         10,
                     )
-                    await asyncio.wait_for(proto.ready, 10)
+                    proto = made
+                    await asyncio.wait_for(made.ready, 10)
                     break
                 except (OSError, TimeoutError, ConnectionError) as exc:
+                    if proto is not None:
+                        # A late handshake must not count: this attempt is abandoned.
+                        proto.window = Window()
+                        if proto.transport is not None:
+                            proto.transport.close()
                     if attempt == (0 if args.probe else 2):
                         failures.append(f"{type(exc).__name__}: {exc}")
                         return
                     await asyncio.sleep(0.2)
+        assert proto is not None
         if is_stuck:
             assert proto.transport is not None
             proto.transport.pause_reading()
