@@ -321,7 +321,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     warmup = args.warmup or (1.0 if quick else 2.0)
     must = 0 if quick else 1000
 
-    fanout.prepare()
+    fanout.prepare(clean_logs=True)
     targets: dict[str, Target] = {}
     why = fanout.relay_available()
     if why is None:

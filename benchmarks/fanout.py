@@ -487,11 +487,14 @@ def capacity(points: Sequence[Point]) -> int:
     return max(ok) if ok else 0
 
 
-def prepare() -> None:
+def prepare(clean_logs: bool = False) -> None:
+    """Raise the open-file limit (inherited by every process started here) and make the
+    work directory; ``clean_logs``: start the targets' logs afresh."""
     raise_nofile()
     WORK.mkdir(parents=True, exist_ok=True)
-    for f in WORK.glob("*.log"):
-        f.unlink()
+    if clean_logs:
+        for f in WORK.glob("*.log"):
+            f.unlink()
 
 
 def relay_costs(quick: bool = False) -> list[dict[str, object]]:
