@@ -80,7 +80,7 @@ class SubscriberSink(Protocol):
 CLEAN, DIRTY, BEHIND, CLOSED = "live", "skipping", "catching-up", "closed"
 
 
-@dataclass(eq=False)
+@dataclass(eq=False, slots=True)
 class Subscriber:
     """One subscriber: the handle :meth:`Hub.subscribe` returns."""
 

@@ -58,6 +58,52 @@ DEFAULT_WRITE_LIMIT = 256 * 1024
 """Bytes a connection's transport may hold before it misses frames (~25 json frames)."""
 
 
+class _RelayConnection(ServerConnection):
+    """A ServerConnection that keeps its sink's ``ok`` flag current.
+
+    Everything that can change whether a prebuilt frame may be written goes through one
+    of these methods: flow control (``pause_writing``/``resume_writing``), bytes or EOF
+    from the peer (a close frame makes the state CLOSING), anything the protocol sends
+    (``send_data``: our close, a failure's close frame) and the end of the connection.
+    So ``can_write()`` reads one attribute instead of asking four objects every frame."""
+
+    relay_sink: WebSocketSink | None = None
+
+    def _refresh(self) -> None:
+        sink = self.relay_sink
+        if sink is not None:
+            sink.ok = (
+                not self.paused
+                and self.send_in_progress is None
+                and self.protocol.state is OPEN
+                and not self.transport.is_closing()
+            )
+
+    def send_data(self) -> None:
+        super().send_data()
+        self._refresh()
+
+    def data_received(self, data: bytes) -> None:
+        super().data_received(data)
+        self._refresh()
+
+    def eof_received(self) -> None:
+        super().eof_received()
+        self._refresh()
+
+    def pause_writing(self) -> None:
+        super().pause_writing()
+        self._refresh()
+
+    def resume_writing(self) -> None:
+        super().resume_writing()
+        self._refresh()
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        super().connection_lost(exc)
+        self._refresh()
+
+
 class WebSocketSink:
     """The hub's view of one WebSocket connection: direct writes of prebuilt frames."""
 
@@ -65,43 +111,43 @@ class WebSocketSink:
     __slots__ = (
         "_closing",
         "_conn",
-        "_limit",
         "_protocol",
         "_transport",
         "catch_up_wanted",
         "close_request",
         "ended",
+        "ok",
         "peer",
         "write_unchecked",
     )
 
-    def __init__(self, conn: ServerConnection, limit: int, peer: str) -> None:
+    def __init__(self, conn: ServerConnection, peer: str) -> None:
         self._conn = conn
         self._protocol = conn.protocol
         self._transport = conn.transport
         self._closing = self._transport.is_closing
-        self._limit = limit
         self.peer = peer
         self.catch_up_wanted = asyncio.Event()
         self.ended = asyncio.Event()
         self.close_request: tuple[int, str] | None = None
+        self.ok = False
+        """Open, no fragmented send in progress, transport buffer under its bound: kept
+        current by :class:`_RelayConnection` (the server's ``write_limit`` is the bound:
+        the transport pauses the connection as soon as its buffer goes above it, and
+        resumes it below a quarter)."""
         self.write_unchecked = self._transport.write
         """For frames, right after ``can_write()`` said yes (the hub's inner loop): the
         transport's own write, one Python call less per subscriber and frame."""
+        if isinstance(conn, _RelayConnection):
+            conn.relay_sink = self
+            conn._refresh()
+        else:  # pragma: no cover - the publisher always builds _RelayConnection
+            self.ok = conn.protocol.state is OPEN
 
     def can_write(self) -> bool:
-        """Open, no fragmented message in progress, transport buffer under its bound.
-
-        ``paused`` is the connection's own flow-control flag: the server's
-        ``write_limit`` is this sink's bound, so the transport calls ``pause_writing``
-        as soon as its buffer goes above it (and ``resume_writing`` below a quarter)."""
-        conn = self._conn
-        return (
-            not conn.paused
-            and conn.send_in_progress is None
-            and self._protocol.state is OPEN
-            and not self._closing()
-        )
+        """May a prebuilt frame be written now (see ``ok``)? ``is_closing`` covers a
+        transport that failed a send and has not told the connection yet."""
+        return self.ok and not self._closing()
 
     def write(self, data: bytes) -> None:
         """Write one whole, prebuilt frame (dropped if the connection is not open)."""
@@ -214,6 +260,7 @@ class WebSocketPublisher:
             ping_timeout=self.ping_interval,
             close_timeout=self.close_timeout,
             ssl=self.ssl,
+            create_connection=_RelayConnection,
         )
         sock = self._server.sockets[0]
         self.port = int(sock.getsockname()[1])
@@ -292,7 +339,7 @@ class WebSocketPublisher:
         sub, ticket = pending
         peer = ":".join(str(p) for p in (conn.remote_address or ())[:2])
         set_send_buffer(conn.transport, self.send_buffer)
-        sink = WebSocketSink(conn, self.write_limit, peer)
+        sink = WebSocketSink(conn, peer)
         handle: Subscriber | None = None
         self.connections += 1
         try:
