@@ -191,6 +191,7 @@ class _Group:
         self.frames = 0
         self.bytes = 0
         self.last_len = 0
+        self.render_failed = False
 
     def __len__(self) -> int:
         return len(self.clean) + len(self.dirty) + len(self.behind)
@@ -690,8 +691,12 @@ class Hub:
         try:
             data = self._framed(entry, group, "live")
         except Exception:
+            # e.g. a bone filter beyond a frame whose source changed its bone count:
+            # counted every time, logged once per group
             self.encode_errors += 1
-            logger.exception("rendering %s for subscribers failed", group.fmt)
+            if not group.render_failed:
+                group.render_failed = True
+                logger.exception("rendering %s for subscribers failed", group.fmt)
             return
         n = len(data)
         group.frames += 1

@@ -430,3 +430,20 @@ def test_a_subscriber_that_drained_while_the_source_stalled_is_not_closed() -> N
     assert sink.closed is None
     _publish(hub, clock, 700)
     assert [(m["seq"], m["dropped"]) for m in _frames(sink)] == [(0, 0), (2, 1)]
+
+
+def test_a_source_changing_its_bone_count_costs_only_the_impossible_variant(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    hub, clock = _hub()
+    fingers, body = MemorySink(), MemorySink()
+    hub.subscribe(hub.parse("bones=RightHandThumb1"), fingers)
+    hub.subscribe(hub.parse("bones=Hips"), body)
+    for i in range(5):
+        frame, raw = make_frame(i, bones=59 if i < 2 else 21)
+        clock.now = 1000.0 + i / RATE
+        hub.publish(frame, raw, clock.now, "binary")
+    assert len(_frames(body)) == 5
+    assert len(_frames(fingers)) == 2
+    assert hub.encode_errors == 3
+    assert sum("rendering" in r.getMessage() for r in caplog.records) == 1
