@@ -321,6 +321,11 @@ class NatsPublisher:
             self.detach()
             await self.link.close()
 
+    async def close(self) -> None:
+        """Stop taking entries and close the client (also done when ``run`` ends)."""
+        self.detach()
+        await self.link.close()
+
     async def _drain(self, nc: Any) -> None:
         from nats import errors
 

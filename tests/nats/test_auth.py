@@ -58,9 +58,11 @@ async def test_a_wrong_token_is_retried_and_counted_never_fatal(
         pub = ingest.nats
         assert pub is not None
         await wait_for(lambda: sum(pub.link.errors.values()) >= 2, 15, "refused connects")
+        await wait_for(
+            lambda: "Authorization" in str(pub.statistics()["last_error"]), 15, "the refusal"
+        )
         st = pub.statistics()
         assert st["connected"] is False and st["published"] == 0
-        assert "Authorization" in str(st["last_error"])
         assert ingest.hub.state.value == "live" and ingest.hub.frames_in > 20
         source: Any = edge.source
         assert source.link.connected is False
