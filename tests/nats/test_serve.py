@@ -133,3 +133,29 @@ async def test_bad_nats_flags_are_refused() -> None:
         _out, err = await asyncio.wait_for(proc.communicate(), 30)
         assert proc.returncode in (1, 2), (args, err)
         assert why in err, (args, err)
+
+
+async def test_the_config_files_nats_section(nats_servers: NatsServers, tmp_path: Path) -> None:
+    import nats
+
+    server = nats_servers.server()
+    config = tmp_path / "relay.toml"
+    config.write_text(
+        '[source]\nurl = "sim://?bones=21&rate=60"\n'
+        f'[nats]\nservers = ["{server.url}"]\nname = "cfg"\nprefix = "site.relay"\n'
+    )
+    nc = await nats.connect(server.url)
+    try:
+        sub = await nc.subscribe("site.relay.cfg.>")
+        async with serve("--config", str(config)) as (url, _proc):
+            subjects = set()
+            while len(subjects) < 2:
+                msg = await sub.next_msg(timeout=20)
+                subjects.add(msg.subject)
+            status = json.loads(
+                await asyncio.to_thread(get, url.replace("ws", "http", 1) + "/api/status")
+            )
+    finally:
+        await nc.close()
+    assert subjects == {"site.relay.cfg.0.calc", "site.relay.cfg.status"}
+    assert status["nats"]["subjects"] == "site.relay.cfg.<avatar>.calc, site.relay.cfg.status"
