@@ -163,9 +163,7 @@ def payload_bodies(pay: FloatArray, n: int, placement: ContactPlacement) -> Floa
     if placement == "end" or n <= 21:
         return pay[:, : 16 * n].reshape(len(pay), n, 16)
     # contacts right after bone 21: copy the bones around them.
-    body = np.empty((len(pay), 16 * n), dtype=np.float32)
-    body[:, : 21 * 16] = pay[:, : 21 * 16]
-    body[:, 21 * 16 :] = pay[:, 21 * 16 + 2 : 16 * n + 2]
+    body = np.concatenate((pay[:, : 21 * 16], pay[:, 21 * 16 + 2 : 16 * n + 2]), axis=1)
     body.flags.writeable = False
     return body.reshape(len(pay), n, 16)
 
@@ -509,18 +507,26 @@ class BinaryDecoder:
         count = layout.count
         block = np.frombuffer(buf, "<f4", k * (16 + count), run[0][0])
         pay = block.reshape(k, 16 + count)[:, 16:]
-        # section 3 / performance.md: every float finite, and unit quaternions.
-        finite = np.isfinite(pay).all(axis=1)
         placements: list[ContactPlacement]
         if not layout.has_placement or self._placement is not None:
             placement: ContactPlacement = self._placement or "after-body"
             body = payload_bodies(pay, layout.n, placement)
-            ok = finite & unit_quaternions(body, self._tol)
-            good = k if ok.all() else int(np.argmin(ok))
-            placements = [placement] * good
             bodies = {placement: body}
+            # section 3 / performance.md: every float finite, and unit quaternions; first
+            # for the whole batch at once, frame by frame only when something fails.
+            q = body[:, :, 6:10]
+            sq = np.einsum("ijk,ijk->ij", q, q)
+            np.subtract(sq, np.float32(1.0), out=sq)
+            np.abs(sq, out=sq)
+            if sq.max() <= self._tol and np.isfinite(pay).all():
+                good = k
+            else:
+                ok = np.isfinite(pay).all(axis=1) & (sq.max(axis=1) <= self._tol)
+                good = k if ok.all() else int(np.argmin(ok))
+            placements = [placement] * good
         else:
             # section 3: detect the placement; only one reading gives unit quaternions.
+            finite = np.isfinite(pay).all(axis=1)
             bodies = {pl: payload_bodies(pay, layout.n, pl) for pl in ("after-body", "end")}
             ok_a = finite & unit_quaternions(bodies["after-body"], self._tol)
             ok_e = finite & unit_quaternions(bodies["end"], self._tol)
