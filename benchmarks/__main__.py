@@ -127,10 +127,22 @@ def at(points: Sequence[Point], scenario: str, target: str, n: int) -> Point | N
     return None
 
 
+def slope(a: Point, b: Point) -> float | None:
+    """Microseconds of target CPU per extra message between two points."""
+    ca, cb = a.result.get("target_cpu_s"), b.result.get("target_cpu_s")
+    ma, mb = a.result.get("messages") or 0, b.result.get("messages") or 0
+    if ca is None or cb is None or mb <= ma:
+        return None
+    return float(1e6 * (cb - ca) / (mb - ma))
+
+
 def summarize(points: Sequence[Point], extra: dict[str, Any]) -> dict[str, Any]:
     """Capacities side by side and the issue's targets."""
     summary: dict[str, Any] = {"capacity": {}, "targets": []}
-    scenarios = sorted({p.scenario for p in points if not p.stuck and p.scenario != "soak"})
+    scenarios = sorted(
+        {p.scenario for p in points if p.scenario not in ("soak", "slow-subscriber", "smoke")}
+        | {p.scenario for p in points if p.scenario == "smoke"}
+    )
     for sc in scenarios:
         summary["capacity"][sc] = {
             t: fanout.capacity(by(points, sc, t)) for t in sorted({p.target for p in points
@@ -163,7 +175,10 @@ def summarize(points: Sequence[Point], extra: dict[str, Any]) -> dict[str, Any]:
                 f"relay {cap['relay']} vs naive {cap['naive']}",
                 cap["relay"] >= 10 * cap["naive"] if cap["naive"] else cap["relay"] > 0,
             )
-        # CPU per message at every N both measured, quoted at the largest common N.
+        # CPU per message, quoted at the largest N both measured while the relay kept up
+        # with its input (>= 115 frames/s), and as the slope between the two largest such
+        # N (the marginal cost of one more subscriber's message, without the per-frame
+        # work of decoding and rendering).
         if limit_name:
             common = [
                 (p.n, p, q)
@@ -171,7 +186,7 @@ def summarize(points: Sequence[Point], extra: dict[str, Any]) -> dict[str, Any]:
                 if (q := at(points, sc, limit_name, p.n)) is not None
                 and p.result.get("target_us_per_msg")
                 and q.result.get("target_us_per_msg")
-                and p.ok
+                and (p.result.get("source_hz") or 0) >= 115
             ]
             if common:
                 n, p, q = max(common, key=lambda c: c[0])
@@ -182,6 +197,15 @@ def summarize(points: Sequence[Point], extra: dict[str, Any]) -> dict[str, Any]:
                     f"= {ratio:.2f}x",
                     ratio <= 1.5,
                 )
+            if len(common) >= 2:
+                (n1, p1, q1), (n2, p2, q2) = sorted(common, key=lambda c: c[0])[-2:]
+                sr, sl = slope(p1, p2), slope(q1, q2)
+                if sr is not None and sl:
+                    add(
+                        f"{sc}: marginal CPU per message, N={n1}->{n2} (information)",
+                        f"relay {sr:.2f} vs {limit_name} {sl:.2f} us = {sr / sl:.2f}x",
+                        None,
+                    )
     r1000 = at(points, "ws-mix12", "relay", 1000)
     l1000 = None
     for name in ("wirelimit-c", "wirelimit-py"):
