@@ -338,7 +338,10 @@ class Hub:
         """A frame from the source: ring, gates, groups, writes. Never waits."""
         if self.state is not SourceState.LIVE:
             self._set_state(SourceState.LIVE, "frames flowing", t)
-        self.last_arrival = t
+        # A relayed frame (seq given: an edge relay's NATS source) keeps the ingest
+        # relay's stamp ``t``; staleness is judged by when it reached this relay, so that
+        # the two hosts' clocks need not agree.
+        self.last_arrival = t if seq is None or self._clock is None else self._clock()
         self.frames_in += 1
         self.bytes_in += len(raw)
         self.n_bones = frame.n_bones

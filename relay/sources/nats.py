@@ -345,8 +345,8 @@ class NatsSource(Source):
 
     def _check_clocks(self) -> None:
         """Warn once when the hosts' clocks clearly disagree: ``t`` is the ingest relay's
-        stamp, and this relay's stale check and latency figures compare it with its own
-        clock."""
+        stamp, and latency figures compare it with this host's clock (the hub judges
+        staleness by when relayed frames reach it, whatever their ``t``)."""
         delay = self.delay_min
         if self._clock_warned or delay is None or len(self._lag_mins) < 3:
             return
@@ -355,7 +355,8 @@ class NatsSource(Source):
             logger.warning(
                 "nats source %s: frames arrive %+.3f s after their stamps by this host's "
                 "clock: the two hosts' clocks differ (synchronise them, e.g. with NTP); "
-                "until then staleness and latency figures here are off by that much",
+                "until then latency figures measured from t are off by that much "
+                "(staleness is judged by this host's clock and is not affected)",
                 self.subject,
                 delay,
             )
