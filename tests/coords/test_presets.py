@@ -67,7 +67,9 @@ def convert(options: dict[str, str], export: Export | None = None) -> np.ndarray
     conv = Converter(parse_contract(options), export or Export(), SKELETON)
     out = conv.convert(pose()).data
     assert out.dtype == np.float32 and out.shape == (21, 16)
-    assert np.all(out == out[0])  # every bone the same, no bone left behind
+    # every bone the same, no bone left behind (numpy's SIMD lanes and its scalar tail
+    # may round one float32 ulp apart)
+    np.testing.assert_allclose(out, np.broadcast_to(out[0], out.shape), rtol=4e-7, atol=1e-7)
     return out[0]
 
 
