@@ -2,6 +2,9 @@
 
 - the codec and coordinate micro-benchmarks (``benchmarks/bench_codec.py``,
   ``benchmarks/bench_coords.py``: their ``run(quick)``), when present;
+- the NATS hop (``benchmarks/bench_nats.py``, issue 8): the latency a ``nats-server`` and
+  an edge relay add between the ingest relay's arrival stamp and a subscriber, beside a
+  bare nats-py hop of the same size;
 - the fan-out benchmark (``benchmarks/fanout.py``): the relay, the naive relay and the wire's
   limit (Python and C), each a separate process fed at 120 Hz with 59-bone frames, with a
   load generator in another process, over WebSocket and TCP, N subscribers escalating until
@@ -37,12 +40,16 @@ from benchmarks.fanout import (
 )
 
 MICRO = ("bench_codec", "bench_coords")
+NATS = ("bench_nats",)
+"""The NATS hop (issue 8): ingest relay -> nats-server -> edge relay, its own processes."""
 
 
-def run_micro(quick: bool) -> tuple[list[dict[str, object]], list[str]]:
+def run_micro(
+    quick: bool, names: Sequence[str] = MICRO
+) -> tuple[list[dict[str, object]], list[str]]:
     rows: list[dict[str, object]] = []
     notes: list[str] = []
-    for name in MICRO:
+    for name in names:
         try:
             mod = importlib.import_module(f"benchmarks.{name}")
         except ModuleNotFoundError as exc:
@@ -59,9 +66,14 @@ def run_micro(quick: bool) -> tuple[list[dict[str, object]], list[str]]:
     return rows, notes
 
 
-def print_micro(rows: Sequence[dict[str, object]], notes: Sequence[str]) -> None:
-    print("\n## Micro-benchmarks (codec, coordinates)")
-    for module in MICRO:
+def print_micro(
+    rows: Sequence[dict[str, object]],
+    notes: Sequence[str],
+    names: Sequence[str] = MICRO,
+    title: str = "Micro-benchmarks (codec, coordinates)",
+) -> None:
+    print(f"\n## {title}")
+    for module in names:
         mine = [r for r in rows if r.get("module") == module]
         if not mine:
             continue
@@ -300,7 +312,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--only",
         action="append",
         metavar="SCENARIO",
-        help="ws-mix12, ws-identical, tcp-identical, tcp-mix8, slow-subscriber, soak, micro",
+        help="ws-mix12, ws-identical, tcp-identical, tcp-mix8, slow-subscriber, soak, micro, "
+        "costs, nats",
     )
     ap.add_argument(
         "--targets",
@@ -329,6 +342,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         micro_rows, micro_notes = run_micro(quick)
         out["micro"] = micro_rows
         notes.extend(micro_notes)
+
+    nats_rows: list[dict[str, object]] = []
+    if enabled("nats"):
+        print("measuring the NATS hop ...", file=sys.stderr, flush=True)
+        nats_rows, nats_notes = run_micro(quick, NATS)
+        out["nats"] = nats_rows
+        notes.extend(nats_notes)
 
     cost_rows: list[dict[str, object]] = []
     if enabled("costs"):
@@ -480,7 +500,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"# relay benchmarks ({'quick' if quick else 'full'}): {m['date']}")
     print(f"nproc {m['nproc']}, Python {m['python']}, {m['platform']}")
     if micro_rows or enabled("micro"):
-        print_micro(micro_rows, [n for n in notes if n.startswith("benchmarks/")])
+        print_micro(micro_rows, [n for n in notes if n.startswith("benchmarks/bench_co")])
+    if nats_rows or enabled("nats"):
+        print_micro(
+            nats_rows,
+            [n for n in notes if n.startswith("benchmarks/bench_nats")],
+            NATS,
+            "The NATS hop at 120 Hz, 59-bone frames (target: added p99 <= 2 ms)",
+        )
     if cost_rows:
         print("\n## The relay's own work, in process (median us)\n")
         print("| work | us |")
