@@ -44,7 +44,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from relay.model import ContactPlacement, FloatArray, Frame, Tokens
-from relay.protocol.events import BytesDiscarded, Event, FrameReceived
+from relay.protocol.events import DiscardRuns, Event, FrameReceived
 
 HEADER = struct.Struct("<H4BII32sI12sH")
 """start token, version (build, revision, minor, major), DataCount, avatar index,
@@ -194,7 +194,7 @@ class _Layout:
         return self.n > 21
 
 
-class BinaryDecoder:
+class BinaryDecoder(DiscardRuns):
     """Sans-I/O decoder of the binary Calc stream (calc-stream.md sections 2-3).
 
     ``contacts``: ``"auto"`` detects the contact placement of >21-bone frames from the
@@ -249,21 +249,16 @@ class BinaryDecoder:
         self._layouts = layouts
         self._max_count = max_data_count
         self._max_buffer = max_buffer
-        self._max_run = max_run
+        self._init_discards(REASONS, max_run)
         self._tol = np.float32(quat_tolerance)
         self._forced = contacts != "auto"
         self._placement: ContactPlacement | None = None if contacts == "auto" else contacts
         self._tail = b""
         self._eof = False
-        self._events: list[Event] = []
-        self._pending_count = 0
-        self._pending_reason = ""
         self._names: dict[bytes, str] = {}
         # counters
         self._frames = 0
         self._bytes_in = 0
-        self._runs: dict[str, int] = dict.fromkeys(REASONS, 0)
-        self._discarded: dict[str, int] = dict.fromkeys(REASONS, 0)
         self._resyncs = 0
         self._peak = 0
 
@@ -316,11 +311,7 @@ class BinaryDecoder:
         return {
             "frames": self._frames,
             "bytes_in": self._bytes_in,
-            "discarded_runs": {r: n for r, n in self._runs.items() if n},
-            "discarded_bytes": {r: n for r, n in self._discarded.items() if n},
-            "discarded_runs_total": sum(self._runs.values()),
-            "discarded_bytes_total": sum(self._discarded.values()),
-            "pending_discard_bytes": self._pending_count,
+            **self._discard_stats(),
             "resyncs": self._resyncs,
             "buffered_bytes": len(self._tail),
             "buffer_peak": self._peak,
@@ -333,27 +324,10 @@ class BinaryDecoder:
 
     # -- discarding ---------------------------------------------------------------------
 
-    def _discard(self, count: int, reason: str) -> None:
-        if count <= 0:
-            return
-        if self._pending_count == 0:
-            self._pending_reason = reason
-        self._pending_count += count
-        while self._pending_count >= self._max_run:
-            self._emit_discard(self._max_run)
-            self._pending_count -= self._max_run
-
-    def _emit_discard(self, count: int) -> None:
-        reason = self._pending_reason
-        self._events.append(BytesDiscarded(count, reason))
-        self._runs[reason] += 1
-        self._discarded[reason] += count
-
     def _flush_pending(self) -> None:
         if self._pending_count:
-            self._emit_discard(self._pending_count)
-            self._pending_count = 0
-            self._resyncs += 0 if self._eof else 1
+            self._resyncs += 0 if self._eof else 1  # a frame follows the run: resynced
+            super()._flush_pending()
 
     # -- headers ------------------------------------------------------------------------
 

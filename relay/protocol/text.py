@@ -42,7 +42,7 @@ from relay.protocol.binary import (
     payload_bodies,
     unit_quaternions,
 )
-from relay.protocol.events import BytesDiscarded, Event, FrameReceived, HeaderReceived
+from relay.protocol.events import DiscardRuns, Event, FrameReceived, HeaderReceived
 
 MALFORMED = "malformed"
 BAD_COUNT = "bad-count"
@@ -158,7 +158,7 @@ def parse_channel_header(tokens: list[str]) -> ChannelHeader | None:
     return ChannelHeader(columns, n, perm)
 
 
-class TextDecoder:
+class TextDecoder(DiscardRuns):
     """Sans-I/O decoder of the string Calc stream (calc-stream.md section 5).
 
     The options mean what they mean for ``BinaryDecoder``; ``max_buffer`` also bounds one
@@ -194,7 +194,7 @@ class TextDecoder:
             raise ValueError("max_buffer must be >= 1024 bytes and max_run >= 1")
         self._layouts = layouts
         self._max_buffer = max_buffer
-        self._max_run = max_run
+        self._init_discards(REASONS, max_run)
         self._tol = np.float32(quat_tolerance)
         self._forced = contacts != "auto"
         self._placement: ContactPlacement | None = None if contacts == "auto" else contacts
@@ -202,15 +202,10 @@ class TextDecoder:
         self._tail = b""
         self._skipping = False
         self._eof = False
-        self._events: list[Event] = []
-        self._pending_count = 0
-        self._pending_reason = ""
         self._next_index: dict[int, int] = {}
         self._frames = 0
         self._header_lines = 0
         self._bytes_in = 0
-        self._runs: dict[str, int] = dict.fromkeys(REASONS, 0)
-        self._discarded: dict[str, int] = dict.fromkeys(REASONS, 0)
         self._peak = 0
 
     # -- public interface -------------------------------------------------------------
@@ -259,11 +254,7 @@ class TextDecoder:
             "frames": self._frames,
             "header_lines": self._header_lines,
             "bytes_in": self._bytes_in,
-            "discarded_runs": {r: n for r, n in self._runs.items() if n},
-            "discarded_bytes": {r: n for r, n in self._discarded.items() if n},
-            "discarded_runs_total": sum(self._runs.values()),
-            "discarded_bytes_total": sum(self._discarded.values()),
-            "pending_discard_bytes": self._pending_count,
+            **self._discard_stats(),
             "buffered_bytes": len(self._tail),
             "buffer_peak": self._peak,
             "max_buffer": self._max_buffer,
@@ -272,29 +263,6 @@ class TextDecoder:
                 "forced" if self._forced else ("detected" if self._placement else "pending")
             ),
         }
-
-    # -- discarding ---------------------------------------------------------------------
-
-    def _discard(self, count: int, reason: str) -> None:
-        if count <= 0:
-            return
-        if self._pending_count == 0:
-            self._pending_reason = reason
-        self._pending_count += count
-        while self._pending_count >= self._max_run:
-            self._emit_discard(self._max_run)
-            self._pending_count -= self._max_run
-
-    def _emit_discard(self, count: int) -> None:
-        reason = self._pending_reason
-        self._events.append(BytesDiscarded(count, reason))
-        self._runs[reason] += 1
-        self._discarded[reason] += count
-
-    def _flush_pending(self) -> None:
-        if self._pending_count:
-            self._emit_discard(self._pending_count)
-            self._pending_count = 0
 
     # -- parsing ------------------------------------------------------------------------
 
