@@ -405,14 +405,9 @@ def statistics_line(relay: RunningRelay, previous: dict[str, float]) -> str:
 
 def _stop_accepting(relay: RunningRelay) -> None:
     """Close the listening sockets; established connections stay until the next phase."""
-    ws_server: Any = getattr(relay.ws, "_server", None)
-    if ws_server is not None:
-        # the listening socket only: websockets' own close() (next phase) sends the 1001s
-        ws_server.server.close()
+    relay.ws.stop_accepting()
     for listener in relay.tcp:
-        server: Any = getattr(listener, "_server", None)
-        if server is not None:
-            server.close()
+        listener.stop_accepting()
 
 
 async def _end_tasks(tasks: Sequence[asyncio.Task[Any]]) -> None:

@@ -347,6 +347,11 @@ class TcpPublisher:
         finally:
             await self.close()
 
+    def stop_accepting(self) -> None:
+        """Close the listening socket; clients already connected keep their streams."""
+        if self._server is not None:
+            self._server.close()
+
     async def close(self) -> None:
         """Stop accepting and close every client (after what is buffered is sent)."""
         server = self._server

@@ -276,6 +276,12 @@ class WebSocketPublisher:
         finally:
             await self.close()
 
+    def stop_accepting(self) -> None:
+        """Close the listening socket only; open connections stay until :meth:`close`,
+        which sends their 1001s."""
+        if self._server is not None:
+            self._server.server.close()
+
     async def close(self) -> None:
         """Stop accepting and close every connection with 1001."""
         server = self._server
