@@ -65,6 +65,14 @@ class RelayProcess:
         self.lines: list[str] = []
         self._queue: queue.Queue[str | None] = queue.Queue()
 
+    def running(self) -> Iterator[RelayProcess]:
+        """Start, yield, stop: the body of a module fixture."""
+        self.start()
+        try:
+            yield self
+        finally:
+            self.stop()
+
     @property
     def http(self) -> str:
         return f"http://127.0.0.1:{self.port}"
@@ -161,14 +169,19 @@ class Dashboard:
         return handle.json_value()
 
 
+def open_dashboard(browser: Any, relay: RelayProcess, width: int, height: int) -> Dashboard:
+    """A new browser context and page for ``relay``; uncaught page errors are recorded
+    (``console_errors``). Close it with ``dash.page.context.close()``."""
+    context = browser.new_context(viewport={"width": width, "height": height})
+    page = context.new_page()
+    dash = Dashboard(page=page, relay=relay)
+    page.on("pageerror", lambda err: dash.console_errors.append(f"uncaught: {err}"))
+    return dash
+
+
 @pytest.fixture(scope="module")
 def relay() -> Iterator[RelayProcess]:
-    proc = RelayProcess()
-    proc.start()
-    try:
-        yield proc
-    finally:
-        proc.stop()
+    yield from RelayProcess().running()
 
 
 @pytest.fixture(scope="module")
@@ -186,23 +199,18 @@ def browser() -> Iterator[Any]:
 
 @pytest.fixture(scope="module")
 def dashboard(browser: Any, relay: RelayProcess) -> Iterator[Dashboard]:
-    context = browser.new_context(viewport={"width": 1400, "height": 860})
-    page = context.new_page()
-    dash = Dashboard(page=page, relay=relay)
+    dash = open_dashboard(browser, relay, 1400, 860)
+    page = dash.page
 
     def on_console(msg: Any) -> None:
         if msg.type == "error" and not dash.restarting:
             dash.console_errors.append(msg.text)
 
-    def on_page_error(err: Any) -> None:
-        dash.console_errors.append(f"uncaught: {err}")
-
     page.on("console", on_console)
-    page.on("pageerror", on_page_error)
     page.on("request", lambda req: dash.requests.append(req.url))
     page.goto(f"{relay.http}/", wait_until="load")
     dash.wait_for("d.state === 'live' && d.framesReceived > 0", timeout_s=20)
     try:
         yield dash
     finally:
-        context.close()
+        page.context.close()

@@ -15,7 +15,7 @@ import pytest
 
 from relay.model import Frame
 from relay.protocol.calcfile import write_calc
-from tests.dashboard.conftest import Dashboard, RelayProcess
+from tests.dashboard.conftest import Dashboard, RelayProcess, open_dashboard
 
 pytestmark = pytest.mark.browser
 
@@ -40,26 +40,19 @@ def _calc_file(path: Path) -> Path:
 @pytest.fixture(scope="module")
 def file_relay(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RelayProcess]:
     path = _calc_file(tmp_path_factory.mktemp("calc") / "once.calc")
-    proc = RelayProcess(source=f"file://{path}")
-    proc.start()
-    try:
-        yield proc
-    finally:
-        proc.stop()
+    yield from RelayProcess(source=f"file://{path}").running()
 
 
 @pytest.fixture(scope="module")
 def replay(browser: Any, file_relay: RelayProcess) -> Iterator[Dashboard]:
-    context = browser.new_context(viewport={"width": 1200, "height": 760})
-    page = context.new_page()
-    dash = Dashboard(page=page, relay=file_relay)
+    dash = open_dashboard(browser, file_relay, 1200, 760)
+    page = dash.page
     page.on("console", lambda m: m.type == "error" and dash.console_errors.append(m.text))
-    page.on("pageerror", lambda err: dash.console_errors.append(f"uncaught: {err}"))
     page.goto(f"{file_relay.http}/")
     try:
         yield dash
     finally:
-        context.close()
+        page.context.close()
 
 
 def test_live_then_ended(replay: Dashboard) -> None:

@@ -13,7 +13,7 @@ from typing import Any
 
 import pytest
 
-from tests.dashboard.conftest import Dashboard, RelayProcess
+from tests.dashboard.conftest import Dashboard, RelayProcess, open_dashboard
 
 pytestmark = pytest.mark.browser
 
@@ -24,26 +24,18 @@ TOKEN = "dashboard-test-token-0123456789"
 def token_relay(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RelayProcess]:
     path: Path = tmp_path_factory.mktemp("tokens") / "tokens.txt"
     path.write_text(f"{TOKEN}\n")
-    proc = RelayProcess("--token-file", str(path))
-    proc.start()
-    try:
-        yield proc
-    finally:
-        proc.stop()
+    yield from RelayProcess("--token-file", str(path)).running()
 
 
 @pytest.fixture(scope="module")
 def guarded(browser: Any, token_relay: RelayProcess) -> Iterator[Dashboard]:
-    context = browser.new_context(viewport={"width": 1200, "height": 760})
-    page = context.new_page()
-    dash = Dashboard(page=page, relay=token_relay)
     # Refused handshakes log console errors by design; uncaught exceptions are bugs.
-    page.on("pageerror", lambda err: dash.console_errors.append(f"uncaught: {err}"))
-    page.on("request", lambda req: dash.requests.append(req.url))
+    dash = open_dashboard(browser, token_relay, 1200, 760)
+    dash.page.on("request", lambda req: dash.requests.append(req.url))
     try:
         yield dash
     finally:
-        context.close()
+        dash.page.context.close()
 
 
 def test_without_a_token_the_page_says_so_and_stops(guarded: Dashboard) -> None:
