@@ -455,7 +455,7 @@ class Hub:
         del own["format"]
         if own["bones"] is None:
             own["bones"] = list(self.skeleton.bones)
-        own["rate"] = sub.rate if sub.rate is not None else self.rate_hz()
+        own["rate"] = sub.rate if sub.rate is not None else _nominal(self.rate_hz())
         subscription.update(own)
         return {
             "type": "hello",
@@ -989,6 +989,17 @@ class Hub:
                 "sum": self.latency_sum,
             },
         }
+
+
+def _nominal(rate: float | None) -> float | None:
+    """A measured source rate as the rate a subscriber gets: the whole number it is
+    within 0.5% of (120, not 119.973), else two decimals."""
+    if rate is None:
+        return None
+    whole = round(rate)
+    if whole > 0 and abs(rate - whole) <= 0.005 * whole:
+        return float(whole)
+    return round(rate, 2)
 
 
 def _options_text(sub: Subscription) -> str:

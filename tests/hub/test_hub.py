@@ -338,6 +338,24 @@ def test_hello_message() -> None:
     assert Hub().session != hub.session
 
 
+@pytest.mark.parametrize(
+    ("interval", "nominal"),
+    [(1 / 119.973, 120.0), (1 / 120.4, 120.0), (1 / 59.9, 60.0), (1 / 72.5, 72.5)],
+)
+def test_hello_gives_the_nominal_rate_and_the_measured_one(
+    interval: float, nominal: float
+) -> None:
+    hub = Hub(Ring(max_frames=400), clock=Clock())
+    for i in range(300):
+        frame, raw = make_frame(i, bones=21)
+        hub.publish(frame, raw, 1000.0 + i * interval, "binary")
+    hello = hub.hello(hub.parse(""))
+    assert hello["subscription"]["rate"] == nominal  # type: ignore[index]
+    assert hello["source"]["rate_hz"] == pytest.approx(1 / interval, rel=1e-3)  # type: ignore[index]
+    # a rate the subscriber asked for is echoed as asked
+    assert hub.hello(hub.parse("rate=30"))["subscription"]["rate"] == 30  # type: ignore[index]
+
+
 def test_ingest_listener_sees_every_entry() -> None:
     hub, clock = _hub()
     seen: list[Entry] = []
