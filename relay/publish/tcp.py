@@ -325,7 +325,8 @@ class TcpPublisher:
     @property
     def url(self) -> str:
         host = f"[{self.host}]" if ":" in self.host else self.host
-        url = f"tcp://{host}:{self.port}"
+        scheme = "tcps" if self.ssl is not None else "tcp"  # as relay tap reads it
+        url = f"{scheme}://{host}:{self.port}"
         if isinstance(self.options, str) and self.options:
             url += "?" + self.options.lstrip("?")
         return url

@@ -153,6 +153,7 @@ key = "{key}"
     )
     async with running_relay("--config", str(cfg), "--ws", "127.0.0.1:0", expect_tcp=1) as relay:
         assert relay.ws.startswith("wss://")
+        assert relay.tcp[0].startswith("tcps://")  # the URL relay tap takes for TLS TCP
         client = ssl.create_default_context(cafile=str(cert))
         frame = await first_frame(f"{relay.ws}/stream?bones=body", ssl=client)
         assert frame["type"] == "frame"
