@@ -323,7 +323,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--ns", help="comma-separated N to escalate through (default 10..2000)")
     ap.add_argument("--window", type=float, help="measurement window, s")
     ap.add_argument("--warmup", type=float, help="warm-up, s")
+    ap.add_argument(
+        "--loadgen",
+        choices=("c", "py", "auto"),
+        help=f"load generator: c (benchmarks/loadgen.c), py (benchmarks/loadgen.py) or auto "
+        f"(C when it compiles); default ${fanout.LOADGEN_ENV}, else auto",
+    )
     args = ap.parse_args(argv)
+    try:
+        fanout.select_loadgen(args.loadgen)
+    except (ValueError, RuntimeError) as exc:
+        ap.error(str(exc))
 
     quick = args.quick
     only = set(args.only or [])
@@ -335,6 +345,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     t_start = time.monotonic()
     out: dict[str, Any] = {"machine": machine(), "quick": quick, "notes": []}
     notes: list[str] = out["notes"]
+    notes.append(fanout.loadgen_note())
 
     micro_rows: list[dict[str, object]] = []
     if enabled("micro"):

@@ -1,8 +1,8 @@
 """Fan-out benchmark: the relay against a naive relay and the wire's limit, side by side.
 
 Every system under test ("target") is a separate process fed at 120 Hz with 59-bone binary
-frames by the feeder (``benchmarks/feeder.py``, its own process); the load generator
-(``benchmarks/loadgen.py``) is a third process. For each target and each N the orchestrator
+frames by the feeder (``benchmarks/feeder.py``, its own process); the load generator is a
+third process. For each target and each N the orchestrator
 starts a fresh target, runs the load generator (connect, warm up, measure a window),
 reads the target's CPU (``/proc/PID/stat`` utime+stime at the window's start and end) and
 peak memory (``VmHWM``), and stops it.
@@ -16,6 +16,13 @@ Targets:
 
 Capacity = the largest N tested with p99 <= 8.3 ms (one frame interval) and >= 99.9% of the
 frames delivered.
+
+The load generator: ``benchmarks/loadgen.c`` (one epoll loop, compiled with ``cc -O2`` into
+the wire limit's build directory) when it compiles, else ``benchmarks/loadgen.py`` (the same
+command line and result; ~35 us of CPU per message, so its one core is what limits the
+figures from a few hundred subscribers on). ``RELAY_BENCH_LOADGEN=c|py`` (or
+``python -m benchmarks --loadgen c|py``) forces either; every result says which measured
+(``"loadgen": "c"`` or ``"py"``).
 """
 
 from __future__ import annotations
@@ -23,6 +30,7 @@ from __future__ import annotations
 import json
 import os
 import queue
+import shutil
 import signal
 import socket
 import subprocess
@@ -54,6 +62,9 @@ TCP_IDENTICAL = ("format=binary",)
 NS = (10, 100, 500, 750, 1000, 1500, 2000)
 NAIVE_NS = (1, 2, 5, 10, 20, 50, 100)
 CLK_TCK = os.sysconf("SC_CLK_TCK")
+LOADGEN_ENV = "RELAY_BENCH_LOADGEN"
+"""``c``, ``py`` or ``auto`` (the default: C when ``benchmarks/loadgen.c`` compiles)."""
+LOADGEN_PY = [PY, "-m", "benchmarks.loadgen"]
 
 
 def free_port() -> int:
@@ -183,6 +194,95 @@ def wirelimit_c_target() -> Target | None:
     return Target("wirelimit-c", command)
 
 
+@dataclass
+class LoadgenChoice:
+    """The load generator chosen by :func:`select_loadgen` (empty until it chooses)."""
+
+    name: str = ""
+    command: list[str] = field(default_factory=list)
+    why_py: str = ""
+
+
+LOADGEN = LoadgenChoice()
+
+
+def build_loadgen_c(out_dir: Path | None = None) -> Path | None:
+    """Compile ``loadgen.c`` with ``cc -O2`` into ``out_dir`` (default: the build directory
+    of ``wirelimit-c``), once: the binary is kept while it is newer than its source. None
+    without a compiler or when it does not compile (the compiler's errors go to stderr)."""
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        return None
+    src = ROOT / "benchmarks" / "loadgen.c"
+    out = out_dir if out_dir is not None else WORK / "build"
+    out.mkdir(parents=True, exist_ok=True)
+    exe = out / "loadgen-c"
+    if exe.exists() and exe.stat().st_mtime >= src.stat().st_mtime:
+        return exe
+    # Compiled aside and renamed: a concurrent run never executes a half-written binary.
+    tmp = out / f".loadgen-c.{os.getpid()}"
+    res = subprocess.run(
+        [cc, "-O2", "-o", str(tmp), str(src), "-lm"], capture_output=True, text=True, check=False
+    )
+    if res.returncode != 0:
+        print(f"loadgen.c did not compile:\n{res.stderr}", file=sys.stderr)
+        tmp.unlink(missing_ok=True)
+        return None
+    os.replace(tmp, exe)
+    return exe
+
+
+def loadgen_command(name: str | None = None) -> tuple[str, list[str]]:
+    """The load generator's name (``c`` or ``py``) and command prefix: ``name`` forces one
+    for this call (RuntimeError when ``c`` does not compile); None: the one
+    :func:`select_loadgen` chose (it chooses on first use)."""
+    if name == "py":
+        return "py", list(LOADGEN_PY)
+    if name == "c":
+        exe = build_loadgen_c()
+        if exe is None:
+            raise RuntimeError("the C load generator (benchmarks/loadgen.c) did not compile")
+        return "c", [str(exe)]
+    if name is not None:
+        raise ValueError(f"unknown load generator {name!r}: c or py")
+    if not LOADGEN.name:
+        select_loadgen()
+    return LOADGEN.name, list(LOADGEN.command)
+
+
+def select_loadgen(choice: str | None = None) -> str:
+    """Choose the load generator of every measurement from now on and return its name.
+
+    ``choice``: ``c``, ``py``, ``auto``, or None for ``$RELAY_BENCH_LOADGEN`` (default
+    ``auto``: C when ``loadgen.c`` compiles, else Python). ValueError for another value,
+    RuntimeError when ``c`` is asked for and does not compile."""
+    want = (choice or os.environ.get(LOADGEN_ENV) or "auto").strip().lower()
+    if want not in ("c", "py", "auto"):
+        raise ValueError(f"load generator {want!r} ({LOADGEN_ENV}): c, py or auto")
+    if want == "auto":
+        want = "py" if build_loadgen_c() is None else "c"
+        why = "no C compiler (cc) or benchmarks/loadgen.c did not compile"
+    else:
+        why = f"forced: {LOADGEN_ENV}=py or --loadgen py"
+    LOADGEN.name, LOADGEN.command = loadgen_command(want)
+    LOADGEN.why_py = why if want == "py" else ""
+    return LOADGEN.name
+
+
+def loadgen_note() -> str:
+    """One line for the notes: which load generator measured."""
+    name, _ = loadgen_command()
+    if name == "c":
+        return (
+            "load generator: C (benchmarks/loadgen.c, one epoll loop) measured every fan-out point"
+        )
+    return (
+        f"load generator: Python (benchmarks/loadgen.py, {LOADGEN.why_py}) measured every "
+        "fan-out point; at ~35 us of CPU per message its one core limits the figures from "
+        "a few hundred subscribers on"
+    )
+
+
 def relay_available() -> str | None:
     """None when ``relay serve`` runs; otherwise why not."""
     res = subprocess.run(
@@ -264,8 +364,10 @@ def measure(
     window: float,
     grace: float = 1.0,
     rss_every: float = 0.0,
+    loadgen: str | None = None,
 ) -> dict[str, Any]:
-    """Run one point; fills and returns ``point.result``."""
+    """Run one point; fills and returns ``point.result``. ``loadgen``: ``c`` or ``py`` for
+    this point, None for the selected one (:func:`select_loadgen`)."""
     ep = Endpoints(free_port(), free_port(), free_port())
     WORK.mkdir(parents=True, exist_ok=True)
     logf = (WORK / f"{target.name}.log").open("ab")
@@ -273,7 +375,9 @@ def measure(
         target.command(feeder.port, ep), cwd=ROOT, stdout=logf, stderr=subprocess.STDOUT
     )
     result: dict[str, Any] = {}
+    lg_name = ""
     try:
+        lg_name, lg_cmd = loadgen_command(loadgen)
         listen = ep.ws if point.transport == "ws" else ep.tcp_negotiated
         wait_port(listen, proc)
         if point.transport == "ws":
@@ -286,18 +390,19 @@ def measure(
             url = f"tcp://127.0.0.1:{ep.tcp_negotiated}"
             extra = ["--negotiate"]
         cmd = [
-            PY, "-m", "benchmarks.loadgen", "--url", url, "--n", str(point.n),
+            *lg_cmd, "--url", url, "--n", str(point.n),
             "--stuck", str(point.stuck), "--warmup", str(warmup), "--window", str(window),
             "--grace", str(grace), *extra,
         ]  # fmt: skip
         for v in point.variants:
             cmd += ["--variant", v]
         result = run_loadgen(cmd, proc.pid, warmup + window + grace + 120, rss_every)
+        result["loadgen"] = lg_name
         result["target_alive"] = proc.poll() is None
         result["vmhwm_mb"] = round((status_kb(proc.pid, "VmHWM") or 0) / 1024, 1)
         result["vmrss_mb"] = round((status_kb(proc.pid, "VmRSS") or 0) / 1024, 1)
     except (RuntimeError, OSError, subprocess.SubprocessError, ValueError) as exc:
-        result = {"error": str(exc)}
+        result = {"error": str(exc), "loadgen": lg_name}
     finally:
         stop(proc)
         logf.close()
@@ -385,9 +490,15 @@ def run_loadgen(
 
 
 def probe(
-    target: Target, feeder: Feeder, transport: str, variants: Sequence[str]
+    target: Target,
+    feeder: Feeder,
+    transport: str,
+    variants: Sequence[str],
+    loadgen: str | None = None,
 ) -> dict[str, str]:
-    """Which variants ``target`` accepts (one subscriber each)."""
+    """Which variants ``target`` accepts (one subscriber each): variant -> ``ok`` or why
+    not. ``loadgen`` as for :func:`measure`."""
+    _, lg_cmd = loadgen_command(loadgen)
     ep = Endpoints(free_port(), free_port(), free_port())
     logf = (WORK / f"{target.name}.log").open("ab")
     proc = subprocess.Popen(
@@ -398,8 +509,8 @@ def probe(
         wait_port(listen, proc)
         scheme = "ws" if transport == "ws" else "tcp"
         port = ep.ws if transport == "ws" else ep.tcp_negotiated
-        cmd = [PY, "-m", "benchmarks.loadgen", "--probe", "--url",
-               f"{scheme}://127.0.0.1:{port}/stream", "--n", "1"]  # fmt: skip
+        cmd = [*lg_cmd, "--probe", "--url", f"{scheme}://127.0.0.1:{port}/stream",
+               "--n", "1"]  # fmt: skip
         if transport == "tcp":
             cmd.append("--negotiate")
         for v in variants:
@@ -478,7 +589,8 @@ def short(p: Point) -> str:
     return (
         f"p50 {r.get('p50_ms')} p99 {r.get('p99_ms')} p99.9 {r.get('p999_ms')} ms, "
         f"delivered {r.get('delivered')}, cpu {r.get('target_cpu_pct')}% "
-        f"({r.get('target_us_per_msg')} us/msg), loadgen {r.get('loadgen_cpu_pct')}%"
+        f"({r.get('target_us_per_msg')} us/msg), loadgen {r.get('loadgen')} "
+        f"{r.get('loadgen_cpu_pct')}% ({r.get('loadgen_us_per_msg')} us/msg)"
     )
 
 
