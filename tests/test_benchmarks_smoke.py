@@ -3,16 +3,25 @@
 Tiny N and 1 s windows: the feeder, each target as its own process (the relay, the
 naive relay, the wire-limit senders in Python and C), the load generator, the CPU and
 memory readings, the capacity summary and ``python -m benchmarks``'s table and JSON.
+
+The two load generators (``benchmarks/loadgen.c`` and ``benchmarks/loadgen.py``) must agree
+on the same target, and the C one must refuse bad input rather than hang. Without a C
+compiler those tests are skipped, except under ``CI=true`` (CI installs gcc).
 """
 
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import socket
 import subprocess
 import sys
+import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -21,6 +30,10 @@ from benchmarks.__main__ import summarize
 
 ROOT = Path(__file__).resolve().parent.parent
 MIX = ("format=json&coords=native", "format=msgpack&coords=native", "format=binary")
+needs_cc = pytest.mark.skipif(
+    shutil.which("cc") is None and os.environ.get("CI") != "true", reason="no C compiler"
+)
+"""The C load generator's tests: skipped without ``cc``, but never under CI=true."""
 
 
 @pytest.fixture(scope="module")
@@ -59,10 +72,20 @@ def measure(
     transport: str,
     variants: tuple[str, ...],
     n: int = 3,
+    *,
+    window: float = 1.0,
+    loadgen: str | None = None,
 ) -> fanout.Point:
     p = fanout.Point("smoke", target.name, transport, variants, n)
-    fanout.measure(target, feeder, p, warmup=0.3, window=1.0, grace=0.3)
+    fanout.measure(target, feeder, p, warmup=0.3, window=window, grace=0.3, loadgen=loadgen)
     return p
+
+
+@pytest.fixture(scope="module")
+def loadgen_c() -> Path:
+    exe = fanout.build_loadgen_c()
+    assert exe is not None, "benchmarks/loadgen.c did not compile"
+    return exe
 
 
 def test_wirelimit_py_websocket(feeder: fanout.Feeder) -> None:
@@ -110,5 +133,232 @@ def test_command_line_writes_table_and_json(tmp_path: Path) -> None:
     assert data["machine"]["nproc"]
     (point,) = data["points"]
     assert point["target"] == "wirelimit-py" and point["n"] == 2
+    # which load generator measured: in the point and in the notes
+    lg = {"c": "C (benchmarks/loadgen.c", "py": "Python (benchmarks/loadgen.py"}
+    assert f"- load generator: {lg[point['loadgen']]}" in res.stdout
+    if shutil.which("cc") is not None:
+        assert point["loadgen"] == "c"
     assert point["messages"] > 0 and point["p99_ms"] is not None
     assert data["summary"]["capacity"]["ws-mix12"]["wirelimit-py"] in (0, 2)
+
+
+def relay_target() -> fanout.Target:
+    why = fanout.relay_available()
+    if why is not None:
+        pytest.skip(why)
+    return fanout.Target("relay", fanout.relay_command)
+
+
+@needs_cc
+@pytest.mark.parametrize(
+    ("target_name", "transport", "variants"),
+    [
+        ("relay", "ws", MIX),
+        ("wirelimit-py", "tcp", fanout.TCP_IDENTICAL),  # the fixed binary listener
+        ("wirelimit-py", "tcp", ("format=json", "format=binary")),  # negotiated
+    ],
+)
+def test_c_and_python_loadgens_agree(
+    feeder: fanout.Feeder,
+    loadgen_c: Path,
+    target_name: str,
+    transport: str,
+    variants: tuple[str, ...],
+) -> None:
+    if target_name == "relay":
+        target = relay_target()
+    else:
+        target = fanout.Target("wirelimit-py", fanout.wirelimit_py_command)
+    window = 1.5
+    points = {lg: measure(target, feeder, transport, variants, n=4, window=window,
+                          loadgen=lg) for lg in ("c", "py")}  # fmt: skip
+    for lg, p in points.items():
+        r = p.result
+        assert r.get("loadgen") == lg, r
+        check_figures(p)
+        assert r["delivered"] > 0.9 and r["worst_subscriber_delivered"] > 0.9, (lg, r)
+        assert r["connect_failures"] == 0 and r["closed_by_server"] == 0, (lg, r)
+        assert 0.0 <= r["p50_ms"] <= r["p99_ms"] <= r["p999_ms"] <= r["max_ms"] < 1000.0
+        assert r["p50_ms"] < 100.0, (lg, r)  # a frame at 120 Hz is 8.3 ms apart
+        assert r["messages"] == sum(
+            round(v["delivered"] * v["subscribers"] * r["frames_in_window"][fmt_of(v)])
+            for v in r["variants"]
+        )
+        for fmt, frames in r["frames_in_window"].items():
+            assert 0.8 * 120 * window <= frames <= 120 * window + 2, (lg, fmt, frames)
+    c, py = points["c"].result, points["py"].result
+    assert c["frames_in_window"].keys() == py["frames_in_window"].keys()
+    for fmt, frames in c["frames_in_window"].items():
+        assert abs(frames - py["frames_in_window"][fmt]) <= max(3, 0.05 * frames), (c, py)
+    assert c.keys() == py.keys()
+    for vc, vp in zip(c["variants"], py["variants"], strict=True):
+        assert vc.keys() == vp.keys()
+        assert vc["variant"] == vp["variant"] and vc["subscribers"] == vp["subscribers"]
+        # the same messages from the same target: the same sizes (JSON's floats vary a little)
+        assert abs(vc["mean_bytes"] - vp["mean_bytes"]) <= 0.02 * vp["mean_bytes"], (vc, vp)
+
+
+def fmt_of(variant: dict[str, Any]) -> str:
+    for part in str(variant["variant"]).split("&"):
+        key, _, value = part.partition("=")
+        if key == "format":
+            return value
+    return "json"
+
+
+@needs_cc
+def test_c_loadgen_probe_names_the_refused_option(feeder: fanout.Feeder, loadgen_c: Path) -> None:
+    target = relay_target()
+    variants = ("format=json&coords=native", "format=cbor", "format=binary&coords=mars")
+    for transport in ("ws", "tcp"):
+        c = fanout.probe(target, feeder, transport, variants, loadgen="c")
+        py = fanout.probe(target, feeder, transport, variants, loadgen="py")
+        assert list(c) == list(py) == list(variants)
+        assert c["format=json&coords=native"] == py["format=json&coords=native"] == "ok"
+        for bad, option, value in (("format=cbor", "format", "cbor"),
+                                   ("format=binary&coords=mars", "coords", "mars")):  # fmt: skip
+            why = c[bad]
+            assert why.startswith("ConnectionError: "), why
+            if transport == "ws":
+                # the Python one gives the status line; the C one adds the 400's body
+                assert py[bad] == "ConnectionError: HTTP/1.1 400 Bad Request"
+                assert why.startswith(py[bad] + ": "), why
+            else:  # negotiated TCP: the relay's error line instead of the hello
+                assert why == py[bad]
+            body = json.loads(why.split(": ", 2 if transport == "ws" else 1)[-1])
+            assert body["option"] == option and body["value"] == value, body
+
+
+def run_c(exe: Path, *args: str, timeout: float = 30) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [str(exe), *args], capture_output=True, text=True, timeout=timeout, check=False
+    )
+
+
+QUICK = ("--warmup", "0", "--window", "0.2", "--grace", "0")
+
+
+@needs_cc
+def test_c_loadgen_refuses_bad_arguments(loadgen_c: Path) -> None:
+    for args, says in [
+        (("--url", "http://127.0.0.1:9/stream"), "unsupported scheme 'http'"),
+        (("--url", "127.0.0.1:9"), "not ws://"),
+        (("--url", "ws://127.0.0.1:99999/stream"), "port out of range"),
+        (("--url", "ws://127.0.0.1:x/stream"), "invalid port"),
+        (("--n", "3"), "required: --url"),
+        (("--url", "ws://127.0.0.1:9/stream", "--n", "many"), "argument --n"),
+        (("--url", "ws://127.0.0.1:9/stream", "--window", "-1"), "argument --window"),
+        (("--url", "ws://127.0.0.1:9/stream", "--connect-concurrency", "0"), "concurrency"),
+        (("--url", "ws://127.0.0.1:9/stream", "--frobnicate"), "unrecognized"),
+        (("--url",), "expected one argument"),
+    ]:
+        t0 = time.monotonic()
+        res = run_c(loadgen_c, *args, *QUICK)
+        assert res.returncode == 2, (args, res)
+        assert says in res.stderr and "usage:" in res.stderr, (args, res.stderr)
+        assert res.stdout == "", (args, res.stdout)
+        assert time.monotonic() - t0 < 5
+
+
+@needs_cc
+def test_c_loadgen_unreachable_port(loadgen_c: Path) -> None:
+    port = fanout.free_port()  # nothing listens there
+    url = f"ws://127.0.0.1:{port}/stream"
+    t0 = time.monotonic()
+    res = run_c(loadgen_c, "--url", url, "--n", "3", "--variant", "format=binary", *QUICK)
+    assert time.monotonic() - t0 < 10  # 3 attempts 0.2 s apart, not a hang
+    assert res.returncode == 0, res.stderr
+    lines = res.stdout.strip().splitlines()
+    assert lines[:3] == [lines[0], "window-start", "window-end"]
+    assert lines[0].startswith("ready 0 in ")
+    r = json.loads(lines[-1])
+    assert r["connected"] == 0 and r["connect_failures"] == 3
+    assert r["first_failure"].startswith("ConnectionRefusedError: [Errno 111]")
+    assert r["delivered"] is None and r["p99_ms"] is None and r["messages"] == 0
+    # the same result, key for key, as the Python load generator's
+    py = subprocess.run(
+        [sys.executable, "-m", "benchmarks.loadgen", "--url", url, "--n", "3",
+         "--variant", "format=binary", *QUICK],
+        cwd=ROOT, capture_output=True, text=True, timeout=60, check=False,
+    )  # fmt: skip
+    expected = json.loads(py.stdout.strip().splitlines()[-1])
+    for key in ("connect_s", "loadgen_cpu_s", "loadgen_cpu_incl_grace_s"):
+        r.pop(key)
+        expected.pop(key)
+    assert r == expected
+    probe = run_c(loadgen_c, "--probe", "--url", url, "--variant", "format=json")
+    assert probe.returncode == 0
+    why = json.loads(probe.stdout)["probe"]["format=json"]
+    assert why.startswith("ConnectionRefusedError"), why
+
+
+@pytest.fixture
+def mute_server() -> Iterator[int]:
+    """A port that accepts connections (the kernel's backlog) and never answers."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen(64)
+        yield s.getsockname()[1]
+
+
+@needs_cc
+def test_c_loadgen_server_that_never_answers(loadgen_c: Path, mute_server: int) -> None:
+    t0 = time.monotonic()
+    res = run_c(loadgen_c, "--url", f"ws://127.0.0.1:{mute_server}/stream", "--n", "2",
+                "--stuck", "1", "--connect-timeout", "0.5", *QUICK)  # fmt: skip
+    assert time.monotonic() - t0 < 5
+    assert res.returncode == 0, res.stderr
+    r = json.loads(res.stdout.strip().splitlines()[-1])
+    assert r["connected"] == 0 and r["stuck"] == 0
+    assert r["connect_failures"] == 1 and r["first_failure"] == "connect phase timed out"
+
+
+@needs_cc
+def test_c_loadgen_server_that_is_not_a_relay(loadgen_c: Path) -> None:
+    """An answer that is not a 101 (WebSocket) or a hello line (TCP) is a failure."""
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(16)
+    srv.settimeout(0.1)
+    port = srv.getsockname()[1]
+    done = threading.Event()
+
+    def serve() -> None:
+        while not done.is_set():
+            try:
+                conn, _ = srv.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            with conn:
+                conn.recv(4096)
+                conn.sendall(b"SSH-2.0-OpenSSH_9.2\r\n\r\n")
+
+    th = threading.Thread(target=serve, daemon=True)
+    th.start()
+    try:
+        for url, extra in ((f"ws://127.0.0.1:{port}/stream", ()),
+                           (f"tcp://127.0.0.1:{port}", ("--negotiate",))):  # fmt: skip
+            res = run_c(loadgen_c, "--url", url, "--n", "2", *extra, *QUICK)
+            assert res.returncode == 0, res.stderr
+            r = json.loads(res.stdout.strip().splitlines()[-1])
+            assert r["connected"] == 0 and r["connect_failures"] == 2, r
+            assert r["first_failure"].startswith("ConnectionError: SSH-2.0-OpenSSH_9.2"), r
+    finally:
+        done.set()
+        th.join(5)
+        srv.close()
+
+
+def test_loadgen_choice() -> None:
+    name, cmd = fanout.loadgen_command("py")
+    assert name == "py" and cmd[-2:] == ["-m", "benchmarks.loadgen"]
+    with pytest.raises(ValueError, match="c or py"):
+        fanout.loadgen_command("java")
+    res = subprocess.run(
+        [sys.executable, "-m", "benchmarks", "--only", "micro"],
+        cwd=ROOT, capture_output=True, text=True, timeout=60, check=False,
+        env={**os.environ, fanout.LOADGEN_ENV: "java"},
+    )  # fmt: skip
+    assert res.returncode == 2 and "RELAY_BENCH_LOADGEN" in res.stderr, res.stderr
