@@ -192,6 +192,10 @@ class _Group:
         self.bytes = 0
         self.last_len = 0
         self.render_failed = False
+        self.shed = 0
+        """Frames this group's gate passed but the hub did not deliver live because a
+        newer frame came with them (:meth:`Hub.publish` ``live=False``): reported as
+        ``dropped`` with the next frame delivered."""
 
     def __len__(self) -> int:
         return len(self.clean) + len(self.dirty) + len(self.behind)
@@ -287,6 +291,9 @@ class Hub:
         self.conversions = 0
         self.frames_sent = 0
         self.frames_dropped = 0
+        self.frames_shed = 0
+        """Frames not written live because a newer one came in the same read."""
+        self._shed_logged = -math.inf
         self.stalled_closed = 0
         self.encode_errors = 0
         self.latency_counts = [0] * (len(LATENCY_BUCKETS) + 1)
@@ -332,10 +339,28 @@ class Hub:
 
     # -- the IngestSink --------------------------------------------------------------------
 
+    sheds_superseded = True
+    """Sources may call :meth:`publish` with ``live=False`` (``StreamFeeder`` does for
+    frames that a newer one of the same avatar follows in the same read)."""
+
     def publish(
-        self, frame: Frame, raw: bytes, t: float, wire: Wire, seq: int | None = None
+        self,
+        frame: Frame,
+        raw: bytes,
+        t: float,
+        wire: Wire,
+        seq: int | None = None,
+        *,
+        live: bool = True,
     ) -> None:
-        """A frame from the source: ring, gates, groups, writes. Never waits."""
+        """A frame from the source: ring, gates, groups, writes. Never waits.
+
+        ``live=False``: the frame came with a newer one of its avatar, so the relay is
+        behind its source. It goes into the ring (``sequential`` subscribers and the
+        ingest listeners get it) but is not written to up-to-date ``latest`` subscribers:
+        they get the newer frame, with this one counted in its ``dropped``. Doing the work
+        of one frame per read instead of every frame lets the relay catch up instead of
+        falling further behind."""
         if self.state is not SourceState.LIVE:
             self._set_state(SourceState.LIVE, "frames flowing", t)
         # A relayed frame (seq given: an edge relay's NATS source) keeps the ingest
@@ -366,9 +391,14 @@ class Hub:
             else:
                 marks[gate.serial] = -1
         self._marks[entry.position % self.ring.max_frames] = (entry.position, marks)
+        if not live:
+            self._shed(entry)
         for group in tuple(self._group_list):  # a delivery may end a group
             if group.gate in passed and group.key in self._groups:
-                self._deliver(group, entry)
+                if live:
+                    self._deliver(group, entry)
+                else:
+                    self._skip(group, entry)
         for fn in self._listeners:
             try:
                 fn(entry)
@@ -603,13 +633,17 @@ class Hub:
             except Exception:
                 logger.exception("subscriber %d: catch-up request failed", rec.id)
 
-    def _fell_behind(self, rec: Subscriber, entry: Entry, now: float) -> None:
-        """``rec`` (up to date so far) could not take ``entry``."""
+    def _fell_behind(self, rec: Subscriber, entry: Entry, now: float, shed: int = 0) -> None:
+        """``rec`` (up to date so far) could not take ``entry``; ``shed`` frames before it
+        were skipped (and counted as dropped only in the message ``rec`` missed)."""
         group = rec.group
-        # It had every frame this group passed before this one.
+        # It had every frame this group passed before this one but the shed ones.
         rec.sent_extra += group.frames - 1 - rec.base_frames
         rec.bytes_extra += group.bytes - group.last_len - rec.base_bytes
-        rec.last_cum = group.gate.cum - 1
+        if shed:
+            rec.dropped -= shed  # reported above for the whole list; it never got them
+            self.frames_dropped -= shed
+        rec.last_cum = group.gate.cum - 1 - shed
         rec.last_t = entry.t
         rec.blocked_since = now
         rec.episodes += 1
@@ -633,6 +667,8 @@ class Hub:
         """Frames a skipping subscriber missed and has not been told about yet."""
         if rec.state == DIRTY and rec.last_cum is not None:
             return max(0, rec.group.gate.cum - rec.last_cum)
+        if rec.state == CLEAN:
+            return rec.group.shed
         return 0
 
     # -- rendering (cached per entry) ------------------------------------------------------
@@ -690,9 +726,38 @@ class Hub:
 
     # -- the live path ---------------------------------------------------------------------
 
+    def _shed(self, entry: Entry) -> None:
+        self.frames_shed += 1
+        now = self._now()
+        if now - self._shed_logged >= 10.0:
+            logger.warning(
+                "relay is behind its source: frames arrive several per read; up-to-date "
+                "latest subscribers get only the newest (%d frames skipped so far, "
+                "counted in their dropped)",
+                self.frames_shed,
+            )
+            self._shed_logged = now
+
+    def _skip(self, group: _Group, entry: Entry) -> None:
+        """``entry`` passed the group's gate but is not written live (see ``publish``):
+        sequential subscribers continue from the ring at ``entry``; the latest ones hear of
+        it as ``dropped`` with the next frame."""
+        group.shed += 1
+        sequential = [r for r in group.clean if r.subscription.policy == "sequential"]
+        for rec in sequential:
+            group.clean.remove(rec)
+            rec.sent_extra += group.frames - rec.base_frames
+            rec.bytes_extra += group.bytes - rec.base_bytes
+            rec.last_cum = group.gate.cum - 1
+            rec.last_t = entry.t
+            rec.cursor = entry.position
+            self._join(rec, BEHIND)
+            self._request_catch_up(rec)
+
     def _deliver(self, group: _Group, entry: Entry) -> None:
+        shed, group.shed = group.shed, 0
         try:
-            data = self._framed(entry, group, "live")
+            data = self._framed(entry, group, "live", shed)
         except Exception:
             # e.g. a bone filter beyond a frame whose source changed its bone count:
             # counted every time, logged once per group
@@ -706,6 +771,9 @@ class Hub:
         group.bytes += n
         group.last_len = n
         clean = group.clean
+        if shed:
+            for rec in clean:
+                self._report_dropped(rec, shed)
         missed: list[Subscriber] = []
         broken: list[Subscriber] = []
         # The inner loop: one prebuilt bytes object, a plain list, two calls each.
@@ -739,7 +807,7 @@ class Hub:
                 rec.state = DIRTY
                 gone.append(rec)
                 continue
-            self._fell_behind(rec, entry, now)
+            self._fell_behind(rec, entry, now, shed)
         for rec in gone:
             self.unsubscribe(rec)
         for rec in broken:
@@ -979,6 +1047,7 @@ class Hub:
             "groups": len(self._group_list),
             "frames_sent": self.frames_sent,
             "frames_dropped": self.frames_dropped,
+            "frames_shed": self.frames_shed,
             "stalled_closed": self.stalled_closed,
             "encodes": dict(self.encodes),
             "encode_errors": self.encode_errors,

@@ -77,7 +77,14 @@ class _Recorder:
 
     # IngestSink
     def publish(
-        self, frame: Frame, raw: bytes, t: float, wire: Wire, seq: int | None = None
+        self,
+        frame: Frame,
+        raw: bytes,
+        t: float,
+        wire: Wire,
+        seq: int | None = None,
+        *,
+        live: bool = True,
     ) -> None:
         self.frames += 1
         if self.frames_wanted is not None and self.frames >= self.frames_wanted:

@@ -32,12 +32,21 @@ class IngestSink(Protocol):
     """What a source feeds: the hub."""
 
     def publish(
-        self, frame: Frame, raw: bytes, t: float, wire: Wire, seq: int | None = None
+        self,
+        frame: Frame,
+        raw: bytes,
+        t: float,
+        wire: Wire,
+        seq: int | None = None,
+        *,
+        live: bool = True,
     ) -> None:
         """A decoded frame, its exact bytes, its arrival time (Unix s), their wire form.
 
         ``seq`` is given only by a source that relays another relay's frames (NATS), so
-        that the edge's subscribers see the ingest relay's sequence numbers."""
+        that the edge's subscribers see the ingest relay's sequence numbers. ``live=False``
+        (only to a sink with ``sheds_superseded``): a newer frame of the same avatar came
+        in the same read, so this one need not be sent to up-to-date subscribers."""
 
     def set_source_state(self, state: SourceState, detail: str = "") -> None:
         """The source connected, lost its input, is reconnecting, or ended."""

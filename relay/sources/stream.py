@@ -70,6 +70,12 @@ def wire_of(raw: bytes) -> Wire:
     return "binary" if raw[:1] == b"\xff" else "text"
 
 
+SUPERSEDE_AFTER = 3
+"""Frames of one avatar in one read from which all but the newest are not sent live: at
+120 Hz the relay is then at least two frame intervals behind its source, and doing every
+frame's work would keep it behind (``Hub.publish``, ``live=False``)."""
+
+
 @dataclass
 class StreamCounters:
     """What a source counts, across all its streams (``statistics()``)."""
@@ -82,6 +88,8 @@ class StreamCounters:
     discarded_bytes: int = 0
     discarded_by_reason: dict[str, int] = field(default_factory=dict)
     last_arrival: float | None = None
+    superseded: int = 0
+    """Frames a newer one of the same avatar followed in the same read (not sent live)."""
 
     def as_dict(self) -> dict[str, object]:
         # names kept apart from the hub's own (bytes_in, discarded_bytes, detail), which
@@ -95,6 +103,7 @@ class StreamCounters:
             "discarded_bytes_total": self.discarded_bytes,
             "discarded_by_reason": dict(self.discarded_by_reason),
             "last_arrival": self.last_arrival,
+            "superseded": self.superseded,
         }
 
 
@@ -127,6 +136,22 @@ class StreamFeeder:
         self.decoder.receive_data(data)
         self._drain(t)
 
+    def _superseding(self, events: list[Event]) -> dict[int, int] | None:
+        """Per avatar, the position of its newest frame in ``events``, when one avatar has
+        at least ``SUPERSEDE_AFTER`` frames in this one read and the sink can skip the
+        older ones (the hub); else None (every frame is published live)."""
+        if len(events) < SUPERSEDE_AFTER or not getattr(self.sink, "sheds_superseded", False):
+            return None
+        count: dict[int, int] = {}
+        newest: dict[int, int] = {}
+        for i, ev in enumerate(events):
+            if isinstance(ev, FrameReceived):
+                avatar = ev.frame.avatar
+                count[avatar] = count.get(avatar, 0) + 1
+                newest[avatar] = i
+        behind = {a: i for a, i in newest.items() if count[a] >= SUPERSEDE_AFTER}
+        return behind or None
+
     def eof(self, t: float) -> None:
         """The stream ended (a partial frame left in the decoder is reported discarded)."""
         self.decoder.receive_eof()
@@ -135,10 +160,18 @@ class StreamFeeder:
     def _drain(self, t: float) -> None:
         c = self.counters
         sink = self.sink
-        for ev in self.decoder.events_received():
+        events = self.decoder.events_received()
+        newest = self._superseding(events)
+        for i, ev in enumerate(events):
             if isinstance(ev, FrameReceived):
                 c.frames += 1
                 self.frames += 1
+                if newest is not None and newest.get(ev.frame.avatar, i) != i:
+                    # a newer frame of this avatar came in the same read: the relay is
+                    # behind its source (Hub.publish, live=False)
+                    c.superseded += 1
+                    sink.publish(ev.frame, ev.raw, t, wire_of(ev.raw), live=False)
+                    continue
                 sink.publish(ev.frame, ev.raw, t, wire_of(ev.raw))
             elif isinstance(ev, BytesDiscarded):
                 c.discarded_runs += 1

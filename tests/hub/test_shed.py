@@ -1,0 +1,151 @@
+"""A relay behind its source: frames arrive several per read, and up-to-date ``latest``
+subscribers get only the newest of them, told in ``dropped`` how many they missed, while
+``sequential`` ones still get every frame, in order, from the ring."""
+
+from __future__ import annotations
+
+import msgpack
+import orjson
+import pytest
+
+from relay.hub import Hub
+from relay.protocol.binary import BinaryDecoder
+from relay.ring import Ring
+from relay.sources.stream import SUPERSEDE_AFTER, StreamCounters, StreamFeeder
+from tests.hub.frames import MemorySink, make_frame
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.now = 1000.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def frames_of(sink: MemorySink) -> list[dict[str, object]]:
+    out = []
+    for chunk in sink.chunks:
+        msg = msgpack.unpackb(chunk) if chunk[:1] != b"{" else orjson.loads(chunk)
+        if msg["type"] == "frame":
+            out.append(msg)
+    return out
+
+
+class Relay:
+    """A hub fed through a real StreamFeeder and binary decoder, chunk by chunk."""
+
+    def __init__(self) -> None:
+        self.clock = Clock()
+        self.hub = Hub(Ring(max_frames=256), clock=self.clock)
+        self.counters = StreamCounters()
+        self.feeder = StreamFeeder(self.hub, BinaryDecoder(), self.counters)
+        self.next = 0
+
+    def read(self, n: int, avatars: tuple[int, ...] = (0,)) -> list[int]:
+        """One read holding the next ``n`` frames of each avatar; their frame indices."""
+        chunk = b""
+        indices = []
+        for _ in range(n):
+            for avatar in avatars:
+                chunk += make_frame(self.next, avatar=avatar, bones=21)[1]
+            indices.append(self.next)
+            self.next += 1
+        self.clock.now += n / 120
+        self.feeder.feed(chunk, self.clock.now)
+        return indices
+
+
+def test_a_read_of_many_frames_sends_latest_subscribers_only_the_newest() -> None:
+    relay = Relay()
+    latest, sequential = MemorySink(), MemorySink()
+    h_latest = relay.hub.subscribe(relay.hub.parse("format=json"), latest)
+    h_seq = relay.hub.subscribe(relay.hub.parse("format=json&policy=sequential"), sequential)
+    relay.read(1)
+    burst = relay.read(6)
+    relay.read(1)
+    got = frames_of(latest)
+    assert [m["frame"] for m in got] == [0, burst[-1], burst[-1] + 1]
+    assert [m["dropped"] for m in got] == [0, 5, 0]
+    # seq numbers stay those of the ring: the gap shows in seq as well
+    assert [m["seq"] for m in got] == [0, 6, 7]
+    seq = frames_of(sequential)
+    assert [m["frame"] for m in seq] == list(range(8))
+    assert all(m["dropped"] == 0 for m in seq)
+    assert relay.hub.frames_shed == 5
+    assert relay.counters.superseded == 5
+    assert relay.counters.frames == 8  # every frame was decoded, counted and kept
+    assert relay.hub.subscriber_statistics(h_latest)["dropped"] == 5
+    assert relay.hub.subscriber_statistics(h_latest)["sent"] == 3
+    assert relay.hub.subscriber_statistics(h_seq)["dropped"] == 0
+    assert relay.hub.subscriber_statistics(h_seq)["sent"] == 8
+    assert relay.hub.ring.latest() is not None and relay.hub.ring.latest().seq == 7  # type: ignore[union-attr]
+
+
+def test_a_few_frames_per_read_are_all_sent() -> None:
+    relay = Relay()
+    sink = MemorySink()
+    relay.hub.subscribe(relay.hub.parse("format=msgpack"), sink)
+    for _ in range(5):
+        relay.read(SUPERSEDE_AFTER - 1)
+    got = frames_of(sink)
+    assert [m["frame"] for m in got] == list(range(5 * (SUPERSEDE_AFTER - 1)))
+    assert all(m["dropped"] == 0 for m in got)
+    assert relay.hub.frames_shed == 0
+
+
+def test_avatars_are_judged_apart() -> None:
+    relay = Relay()
+    sink = MemorySink()
+    relay.hub.subscribe(relay.hub.parse("format=json"), sink)
+    relay.read(4, avatars=(0, 1))
+    got = frames_of(sink)
+    # the newest frame of each avatar; dropped counts what this subscriber's stream
+    # missed since its previous message, over both avatars (as for a slow subscriber)
+    assert [(m["avatar"], m["frame"]) for m in got] == [(0, 3), (1, 3)]
+    assert [m["dropped"] for m in got] == [6, 0]
+    one = MemorySink()
+    relay.hub.subscribe(relay.hub.parse("format=json&avatar=1"), one)
+    relay.read(4, avatars=(0, 1))
+    assert [(m["avatar"], m["frame"], m["dropped"]) for m in frames_of(one)] == [(1, 7, 3)]
+
+
+def test_a_subscriber_that_also_cannot_write_is_told_every_frame_it_missed() -> None:
+    relay = Relay()
+    fast, slow = MemorySink(), MemorySink()
+    relay.hub.subscribe(relay.hub.parse("format=json"), fast)
+    h_slow = relay.hub.subscribe(relay.hub.parse("format=json"), slow)
+    relay.read(1)
+    slow.writable = False
+    relay.read(6)  # five skipped, and the newest does not fit into slow's buffer
+    slow.writable = True
+    relay.read(1)
+    assert [m["dropped"] for m in frames_of(fast)] == [0, 5, 0]
+    got = frames_of(slow)
+    assert [m["frame"] for m in got] == [0, 7]
+    assert [m["dropped"] for m in got] == [0, 6]
+    assert relay.hub.subscriber_statistics(h_slow)["dropped"] == 6
+    assert relay.hub.frames_dropped == 5 + 6
+
+
+@pytest.mark.parametrize("options", ["format=binary", "format=json&rate=60"])
+def test_binary_and_decimated_subscribers(options: str) -> None:
+    relay = Relay()
+    sink = MemorySink()
+    handle = relay.hub.subscribe(relay.hub.parse(options), sink)
+    for _ in range(150):  # more than a second, so the 60 Hz grid settles
+        relay.read(1)
+    before = relay.hub.subscriber_statistics(handle)["sent"]
+    relay.read(8)
+    relay.read(1)
+    stats = relay.hub.subscriber_statistics(handle)
+    sent = int(stats["sent"]) - int(before)  # type: ignore[call-overload]
+    assert 1 <= sent <= 2  # the newest of the burst (if on the grid), then the next
+    if options == "format=binary":
+        assert stats["dropped"] == 7
+        last = BinaryDecoder()
+        last.receive_data(sink.chunks[-1])
+        (ev,) = last.events_received()
+        assert ev.frame.frame_index == relay.next - 1  # type: ignore[union-attr]
+    else:
+        assert stats["dropped"] in (3, 4)  # 8 frames at 120 Hz are 4 on the 60 Hz grid
