@@ -8,6 +8,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import itertools
+import re
 import sys
 import time
 from collections.abc import AsyncIterator
@@ -308,4 +309,5 @@ async def test_a_slow_client_misses_whole_frames_and_the_others_none() -> None:
     assert slow_idx and gaps > 0, "the slow client missed no frames"
     idx = [f.frame_index for f, _ in frames if f.avatar == 3]
     assert idx == list(range(idx[0], idx[0] + len(idx)))
-    assert "0 frames missed" not in summary, summary
+    missed = re.search(r"\b(\d+) frames missed", summary)
+    assert missed and int(missed.group(1)) > 0, summary
