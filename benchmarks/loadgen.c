@@ -20,8 +20,10 @@
  *   little-endian at offset 50 of the frame. A frame's identity is its seq, or its stamp.
  * - A message counts when its t is in [W0, W1) (the window, after --warmup); receipt goes
  *   on for --grace after W1. Latency = receipt time (CLOCK_REALTIME, once per read()) - t.
- * - Delivered = messages counted / (subscribers x distinct frames seen by any subscriber
- *   of that format in the window). Percentiles as numpy.percentile (linear).
+ * - Delivered = messages counted / (subscribers x frames of that format in the window):
+ *   every seq from the first to the last seen where messages carry seq (json, msgpack),
+ *   so a frame no subscriber got still counts as missed; else the distinct frames seen
+ *   by any subscriber. Percentiles as numpy.percentile (linear).
  * - --stuck K: K more subscribers that complete the handshake and are never read again.
  * - --probe: one subscriber per variant, one attempt each: {"probe": {query: "ok"|why}}.
  *
@@ -371,7 +373,27 @@ typedef struct {
 typedef struct {
     char *fmt;
     idset_t set;
+    long long seq_lo, seq_hi, seq_n; /* the seq numbers seen in the window */
 } domain_t;
+
+/* Frames expected of every subscriber of a format: the distinct frames any of them got,
+ * or, where messages carry seq (gapless at the relay's source), the whole range of seq
+ * in the window: a frame nobody got (a relay that skips frames it is too late for) is
+ * still expected. */
+static size_t domain_frames(const domain_t *d) {
+    size_t n = d->set.count;
+    if (d->seq_n && d->seq_hi >= d->seq_lo) {
+        long long span = d->seq_hi - d->seq_lo + 1;
+        if (span > (long long)n) n = (size_t)span;
+    }
+    return n;
+}
+
+static void domain_seq(domain_t *d, long long seq) {
+    if (!d->seq_n || seq < d->seq_lo) d->seq_lo = seq;
+    if (!d->seq_n || seq > d->seq_hi) d->seq_hi = seq;
+    d->seq_n++;
+}
 
 typedef struct {
     int fd, state, vi, is_stuck, attempt, max_attempts, inpos;
@@ -526,6 +548,7 @@ static void message(conn_t *c, const unsigned char *buf, size_t s, size_t e, dou
     char tag = 'f';
     const unsigned char *id = NULL;
     size_t idlen = 0;
+    long long seqv = -1; /* the seq as a number, when the message has one */
     if (v->kind == K_JSON) {
         size_t lim = e - s > HEAD_SCAN ? s + HEAD_SCAN : e;
         const unsigned char *p = find(buf, s, lim, "\"t\":", 4);
@@ -552,6 +575,11 @@ static void message(conn_t *c, const unsigned char *buf, size_t s, size_t e, dou
             tag = 'b';
             id = buf + qs;
             idlen = qe - qs;
+            if (idlen > 0 && idlen < 20 && buf[qs] >= '0' && buf[qs] <= '9') {
+                seqv = 0;
+                for (size_t d = qs; d < qe && buf[d] >= '0' && buf[d] <= '9'; d++)
+                    seqv = seqv * 10 + (buf[d] - '0');
+            }
         }
         const unsigned char *k = find(buf, s, lim, "\"dropped\":", 10);
         if (k) {
@@ -589,6 +617,12 @@ static void message(conn_t *c, const unsigned char *buf, size_t s, size_t e, dou
             tag = 'b'; /* the seq's msgpack encoding, as bytes: identical for the same frame */
             id = buf + qs;
             idlen = qe - qs;
+            if (ch < 0x80) seqv = ch;
+            else if (extra && qe == qs + 1 + extra) {
+                seqv = 0;
+                for (size_t d = qs + 1; d < qe; d++) seqv = seqv << 8 | buf[d];
+                if (seqv < 0) seqv = -1;
+            }
         }
         const unsigned char *k = find(buf, s, lim, "\xa7" "dropped", 8);
         if (k && (size_t)(k - buf) + 8 < e) {
@@ -610,6 +644,7 @@ static void message(conn_t *c, const unsigned char *buf, size_t s, size_t e, dou
         c->count++;
         if (tag == 'f') idset_add(&domains[v->dom].set, 'f', (const unsigned char *)&t, 8);
         else idset_add(&domains[v->dom].set, 'b', id, idlen);
+        if (seqv >= 0) domain_seq(&domains[v->dom], seqv);
     }
 }
 
@@ -1357,14 +1392,14 @@ int main(int argc, char **argv) {
     for (int d = 0; d < ndomains; d++) {
         if (d) sb_str(&b, ", ");
         sb_json_str(&b, domains[d].fmt);
-        sb_fmt(&b, ": %zu", domains[d].set.count);
+        sb_fmt(&b, ": %zu", domain_frames(&domains[d]));
     }
     sb_str(&b, "}");
     sbuf_t vb = {0};
     const dvec_t **parts = xmalloc(sizeof *parts * (size_t)nvariants);
     for (int i = 0; i < nvariants; i++) {
         variant_t *v = &variants[i];
-        long long exp = (long long)v->conns * (long long)domains[v->dom].set.count;
+        long long exp = (long long)v->conns * (long long)domain_frames(&domains[v->dom]);
         total_count += v->count;
         total_expected += exp;
         dropped_all += v->dropped;
@@ -1386,7 +1421,7 @@ int main(int argc, char **argv) {
     for (int i = 0; i < (int)n; i++) {
         conn_t *c = &conns[i];
         if (c->state != ST_READY && c->state != ST_CLOSED) continue;
-        size_t exp = domains[variants[c->vi].dom].set.count;
+        size_t exp = domain_frames(&domains[variants[c->vi].dom]);
         if (!exp) continue;
         double frac = (double)c->count / (double)exp;
         if (worst < 0 || frac < worst) worst = frac;

@@ -17,9 +17,10 @@ Figures are taken over a window on the stamps: a message counts when its stamp `
 in ``[W0, W1)`` (after ``--warmup``), and receipt continues for ``--grace`` seconds after
 ``W1`` so late messages are counted late rather than lost. Latency = receipt time
 (``time.time()`` once per ``data_received`` call) - ``t``, both on this machine's clock.
-Delivered = messages counted / (subscribers x distinct frames seen by any subscriber of
-the same format in the window; a frame is its ``seq``, or its stamp where there is none):
-every frame that reached at least one subscriber is expected by all.
+Delivered = messages counted / (subscribers x frames of the format in the window): where
+messages carry ``seq`` (json, msgpack), every seq from the first to the last seen in the
+window, so a frame no subscriber got still counts as missed; else (binary) the distinct
+frames seen by any subscriber (a frame is its stamp).
 
 Progress lines go to stdout (``ready N``, ``window-start``, ``window-end``); the result is
 the last line, one JSON object.
@@ -76,6 +77,27 @@ class Variant:
         self.conns = 0
 
 
+class SeqRange:
+    """The seq numbers of a format's messages in the window: where messages carry seq
+    (gapless at the relay's source), every frame from the first to the last is expected,
+    also one that no subscriber got (a relay skipping frames it is too late for)."""
+
+    def __init__(self) -> None:
+        self.lo: int | None = None
+        self.hi: int | None = None
+
+    def see(self, seq: int) -> None:
+        if self.lo is None or seq < self.lo:
+            self.lo = seq
+        if self.hi is None or seq > self.hi:
+            self.hi = seq
+
+    def frames(self, distinct: int) -> int:
+        if self.lo is None or self.hi is None:
+            return distinct
+        return max(distinct, self.hi - self.lo + 1)
+
+
 class Conn(asyncio.Protocol):
     """One subscriber. ``mode``: ``ws`` or ``tcp``; ``fmt``: json, msgpack, binary."""
 
@@ -86,6 +108,7 @@ class Conn(asyncio.Protocol):
         window: Window,
         *,
         stamps: set[object],
+        seqs: SeqRange,
         request: bytes,
         skip_first: bool,
         stuck: bool,
@@ -95,6 +118,7 @@ class Conn(asyncio.Protocol):
         self.fmt = variant.fmt
         self.window = window
         self.stamps = stamps
+        self.seqs = seqs
         self.request = request
         self.buf = b""
         self.handshaking = mode == "ws"
@@ -215,6 +239,7 @@ class Conn(asyncio.Protocol):
         self.messages += 1
         fmt = self.fmt
         dropped = 0
+        seq = -1
         if fmt == "json":
             lim = s + HEAD_SCAN if e - s > HEAD_SCAN else e
             i = buf.find(b'"t":', s, lim)
@@ -231,9 +256,13 @@ class Conn(asyncio.Protocol):
             q = buf.find(b'"seq":', s, lim)
             if q >= 0:
                 ident = buf[q + 6 : buf.find(b",", q + 6, lim)]
+                if ident.isdigit():  # type: ignore[attr-defined]
+                    seq = int(ident)  # type: ignore[call-overload]
             k = buf.find(b'"dropped":', s, lim)
             if k >= 0:
                 m = buf.find(b",", k + 10, e)
+                if m < 0:  # the last key
+                    m = buf.find(b"}", k + 10, e)
                 if buf[k + 10] != 48:  # not "0"
                     dropped = int(buf[k + 10 : m])
         elif fmt == "binary":
@@ -251,7 +280,12 @@ class Conn(asyncio.Protocol):
             if q >= 0:
                 c = buf[q + 4]
                 # the seq's msgpack encoding, as bytes: identical for the same frame
-                ident = buf[q + 4 : q + 5 + {0xCC: 1, 0xCD: 2, 0xCE: 4, 0xCF: 8}.get(c, 0)]
+                extra = {0xCC: 1, 0xCD: 2, 0xCE: 4, 0xCF: 8}.get(c, 0)
+                ident = buf[q + 4 : q + 5 + extra]
+                if c < 0x80:
+                    seq = c
+                elif extra:
+                    seq = int.from_bytes(buf[q + 5 : q + 5 + extra], "big")
             k = buf.find(b"\xa7dropped", s, lim)
             if k >= 0:
                 c = buf[k + 8]
@@ -272,6 +306,8 @@ class Conn(asyncio.Protocol):
             v.bytes += e - s
             self.count += 1
             self.stamps.add(ident)
+            if seq >= 0:
+                self.seqs.see(seq)
 
 
 def ws_request(host: str, port: int, path: str) -> bytes:
@@ -319,6 +355,7 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
     window = Window()
     # Stamps agree within a format (JSON text and a float64 may round differently).
     domains: dict[str, set[object]] = {v.fmt: set() for v in variants}
+    seq_ranges = {fmt: SeqRange() for fmt in domains}
     conns: list[Conn] = []
     stuck: list[Conn] = []
     failures: list[str] = []
@@ -336,6 +373,7 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
             request = b""
             skip = False
         stamps = domains[v.fmt]
+        seqs = seq_ranges[v.fmt]
         async with sem:
             for attempt in range(1 if args.probe else 3):
                 proto: Conn | None = None
@@ -347,6 +385,7 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
                                 v,
                                 window,
                                 stamps=stamps,
+                                seqs=seqs,
                                 request=request,
                                 skip_first=skip,
                                 stuck=is_stuck,
@@ -417,7 +456,7 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
             c.transport.close()
     await asyncio.sleep(0.05)
 
-    expected_frames = {k: len(s) for k, s in domains.items()}
+    expected_frames = {k: seq_ranges[k].frames(len(s)) for k, s in domains.items()}
     total_count = 0
     total_expected = 0
     per_variant = []

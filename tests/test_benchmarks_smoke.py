@@ -362,3 +362,66 @@ def test_loadgen_choice() -> None:
         env={**os.environ, fanout.LOADGEN_ENV: "java"},
     )  # fmt: skip
     assert res.returncode == 2 and "RELAY_BENCH_LOADGEN" in res.stderr, res.stderr
+
+
+@pytest.fixture
+def gappy_server() -> Iterator[int]:
+    """A negotiated-TCP 'relay' streaming JSON frames at 200 Hz that skips every fifth
+    seq (as a relay behind its source does), saying so in the next frame's dropped."""
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(16)
+    srv.settimeout(0.1)
+    done = threading.Event()
+
+    def stream(conn: socket.socket) -> None:
+        with conn:
+            conn.recv(4096)  # the options line
+            conn.sendall(b'{"type":"hello"}\n')
+            seq = 0
+            while not done.is_set():
+                seq += 1
+                if seq % 5 == 4:
+                    continue
+                dropped = 1 if seq % 5 == 0 else 0
+                line = f'{{"type":"frame","seq":{seq},"t":{time.time()!r},"dropped":{dropped}}}\n'
+                try:
+                    conn.sendall(line.encode())
+                except OSError:
+                    return
+                time.sleep(0.005)
+
+    def serve() -> None:
+        while not done.is_set():
+            try:
+                conn, _ = srv.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            threading.Thread(target=stream, args=(conn,), daemon=True).start()
+
+    th = threading.Thread(target=serve, daemon=True)
+    th.start()
+    try:
+        yield srv.getsockname()[1]
+    finally:
+        done.set()
+        th.join(5)
+        srv.close()
+
+
+@pytest.mark.parametrize("which", ["py", pytest.param("c", marks=needs_cc)])
+def test_frames_nobody_got_count_as_missed(which: str, gappy_server: int) -> None:
+    _, cmd = fanout.loadgen_command(which)
+    res = subprocess.run(
+        [*cmd, "--url", f"tcp://127.0.0.1:{gappy_server}", "--negotiate", "--n", "3",
+         "--variant", "format=json", "--warmup", "0.3", "--window", "1.5", "--grace", "0.3"],
+        capture_output=True, text=True, timeout=60, check=False, cwd=ROOT,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    r = json.loads(res.stdout.strip().splitlines()[-1])
+    assert r["connected"] == 3
+    # one seq in five was never sent: 80% delivered, not 100%
+    assert r["delivered"] == pytest.approx(0.8, abs=0.02), r
+    assert r["dropped_in_band"] == pytest.approx(r["messages"] / 4, rel=0.05), r
