@@ -199,6 +199,11 @@ class _HubCollector:
             value=s["frames_dropped"],
         )
         yield CounterMetricFamily(
+            "relay_frames_shed",
+            "Frames not sent live because a newer one came in the same read (relay behind)",
+            value=s["frames_shed"],
+        )
+        yield CounterMetricFamily(
             "relay_subscribers_stalled",
             "Subscribers closed by the stall watchdog",
             value=s["stalled_closed"],

@@ -344,7 +344,7 @@ async def test_metrics_and_status() -> None:
         for name in (
             "relay_frames_in", "relay_bytes_in", "relay_resyncs", "relay_bad_frames",
             "relay_subscribers", "relay_subscribers_by_contract", "relay_frames_sent",
-            "relay_frames_dropped", "relay_publish_to_write_seconds",
+            "relay_frames_dropped", "relay_frames_shed", "relay_publish_to_write_seconds",
         ):  # fmt: skip
             assert name in families, name
         subs = {s.labels["format"]: s.value for s in families["relay_subscribers"].samples}
