@@ -11,6 +11,7 @@ compiler those tests are skipped, except under ``CI=true`` (CI installs gcc).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -19,7 +20,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -313,15 +314,21 @@ def test_c_loadgen_server_that_never_answers(loadgen_c: Path, mute_server: int) 
     assert r["connect_failures"] == 1 and r["first_failure"] == "connect phase timed out"
 
 
-@needs_cc
-def test_c_loadgen_server_that_is_not_a_relay(loadgen_c: Path) -> None:
-    """An answer that is not a 101 (WebSocket) or a hello line (TCP) is a failure."""
+@contextlib.contextmanager
+def tcp_server(
+    handle: Callable[[socket.socket, threading.Event], None],
+) -> Iterator[int]:
+    """A server on 127.0.0.1 calling ``handle(conn, done)`` in a thread per connection;
+    its port. ``done`` is set when the test is over."""
     srv = socket.socket()
     srv.bind(("127.0.0.1", 0))
     srv.listen(16)
     srv.settimeout(0.1)
-    port = srv.getsockname()[1]
     done = threading.Event()
+
+    def one(conn: socket.socket) -> None:
+        with conn:
+            handle(conn, done)
 
     def serve() -> None:
         while not done.is_set():
@@ -331,13 +338,27 @@ def test_c_loadgen_server_that_is_not_a_relay(loadgen_c: Path) -> None:
                 continue
             except OSError:
                 return
-            with conn:
-                conn.recv(4096)
-                conn.sendall(b"SSH-2.0-OpenSSH_9.2\r\n\r\n")
+            threading.Thread(target=one, args=(conn,), daemon=True).start()
 
     th = threading.Thread(target=serve, daemon=True)
     th.start()
     try:
+        yield srv.getsockname()[1]
+    finally:
+        done.set()
+        th.join(5)
+        srv.close()
+
+
+def ssh_banner(conn: socket.socket, done: threading.Event) -> None:
+    conn.recv(4096)
+    conn.sendall(b"SSH-2.0-OpenSSH_9.2\r\n\r\n")
+
+
+@needs_cc
+def test_c_loadgen_server_that_is_not_a_relay(loadgen_c: Path) -> None:
+    """An answer that is not a 101 (WebSocket) or a hello line (TCP) is a failure."""
+    with tcp_server(ssh_banner) as port:
         for url, extra in ((f"ws://127.0.0.1:{port}/stream", ()),
                            (f"tcp://127.0.0.1:{port}", ("--negotiate",))):  # fmt: skip
             res = run_c(loadgen_c, "--url", url, "--n", "2", *extra, *QUICK)
@@ -345,10 +366,6 @@ def test_c_loadgen_server_that_is_not_a_relay(loadgen_c: Path) -> None:
             r = json.loads(res.stdout.strip().splitlines()[-1])
             assert r["connected"] == 0 and r["connect_failures"] == 2, r
             assert r["first_failure"].startswith("ConnectionError: SSH-2.0-OpenSSH_9.2"), r
-    finally:
-        done.set()
-        th.join(5)
-        srv.close()
 
 
 def test_loadgen_choice() -> None:
@@ -364,51 +381,29 @@ def test_loadgen_choice() -> None:
     assert res.returncode == 2 and "RELAY_BENCH_LOADGEN" in res.stderr, res.stderr
 
 
-@pytest.fixture
-def gappy_server() -> Iterator[int]:
+def gappy_stream(conn: socket.socket, done: threading.Event) -> None:
     """A negotiated-TCP 'relay' streaming JSON frames at 200 Hz that skips every fifth
     seq (as a relay behind its source does), saying so in the next frame's dropped."""
-    srv = socket.socket()
-    srv.bind(("127.0.0.1", 0))
-    srv.listen(16)
-    srv.settimeout(0.1)
-    done = threading.Event()
+    conn.recv(4096)  # the options line
+    conn.sendall(b'{"type":"hello"}\n')
+    seq = 0
+    while not done.is_set():
+        seq += 1
+        if seq % 5 == 4:
+            continue
+        dropped = 1 if seq % 5 == 0 else 0
+        line = f'{{"type":"frame","seq":{seq},"t":{time.time()!r},"dropped":{dropped}}}\n'
+        try:
+            conn.sendall(line.encode())
+        except OSError:
+            return
+        time.sleep(0.005)
 
-    def stream(conn: socket.socket) -> None:
-        with conn:
-            conn.recv(4096)  # the options line
-            conn.sendall(b'{"type":"hello"}\n')
-            seq = 0
-            while not done.is_set():
-                seq += 1
-                if seq % 5 == 4:
-                    continue
-                dropped = 1 if seq % 5 == 0 else 0
-                line = f'{{"type":"frame","seq":{seq},"t":{time.time()!r},"dropped":{dropped}}}\n'
-                try:
-                    conn.sendall(line.encode())
-                except OSError:
-                    return
-                time.sleep(0.005)
 
-    def serve() -> None:
-        while not done.is_set():
-            try:
-                conn, _ = srv.accept()
-            except TimeoutError:
-                continue
-            except OSError:
-                return
-            threading.Thread(target=stream, args=(conn,), daemon=True).start()
-
-    th = threading.Thread(target=serve, daemon=True)
-    th.start()
-    try:
-        yield srv.getsockname()[1]
-    finally:
-        done.set()
-        th.join(5)
-        srv.close()
+@pytest.fixture
+def gappy_server() -> Iterator[int]:
+    with tcp_server(gappy_stream) as port:
+        yield port
 
 
 @pytest.mark.parametrize("which", ["py", pytest.param("c", marks=needs_cc)])

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import msgpack
 import numpy as np
+import orjson
 
 from relay.model import Frame
 from relay.protocol.binary import encode_frame
@@ -45,3 +47,23 @@ class MemorySink:
 
     def close(self, code: int, reason: str) -> None:
         self.closed = (code, reason)
+
+
+class Clock:
+    """A clock the test sets (``now``, seconds), for ``Hub(clock=...)``."""
+
+    def __init__(self, now: float = 1000.0) -> None:
+        self.now = now
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def frame_messages(sink: MemorySink) -> list[dict[str, object]]:
+    """The frame messages a sink was given (JSON or msgpack), in order."""
+    out = []
+    for chunk in sink.chunks:
+        msg = msgpack.unpackb(chunk) if chunk[:1] != b"{" else orjson.loads(chunk)
+        if msg["type"] == "frame":
+            out.append(msg)
+    return out

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import msgpack
 import numpy as np
 import orjson
 import pytest
@@ -11,17 +10,9 @@ from relay import formats
 from relay.hub import CLOSE_TOO_SLOW, Hub
 from relay.ring import Entry, Ring
 from relay.sources.base import SourceState
-from tests.hub.frames import MemorySink, make_frame
+from tests.hub.frames import Clock, MemorySink, frame_messages, make_frame
 
 RATE = 120.0
-
-
-class Clock:
-    def __init__(self) -> None:
-        self.now = 1000.0
-
-    def __call__(self) -> float:
-        return self.now
 
 
 def _hub(frames: int = 64, **kw: object) -> tuple[Hub, Clock]:
@@ -34,15 +25,6 @@ def _publish(hub: Hub, clock: Clock, index: int, avatar: int = 0) -> tuple[objec
     clock.now = 1000.0 + index / RATE
     hub.publish(frame, raw, clock.now, "binary")
     return frame, raw
-
-
-def _frames(sink: MemorySink) -> list[dict[str, object]]:
-    out = []
-    for chunk in sink.chunks:
-        msg = msgpack.unpackb(chunk) if chunk[:1] != b"{" else orjson.loads(chunk)
-        if msg["type"] == "frame":
-            out.append(msg)
-    return out
 
 
 def test_encode_once_per_variant_with_many_subscribers(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -88,8 +70,8 @@ def test_latest_skips_and_counts_only_for_the_slow_one() -> None:
     slow.writable = True
     for i in range(4, 6):
         _publish(hub, clock, i)
-    got_fast = _frames(fast)
-    got_slow = _frames(slow)
+    got_fast = frame_messages(fast)
+    got_slow = frame_messages(slow)
     assert [m["seq"] for m in got_fast] == list(range(6))
     assert all(m["dropped"] == 0 for m in got_fast)
     assert [(m["seq"], m["dropped"]) for m in got_slow] == [(0, 0), (4, 3), (5, 0)]
@@ -112,7 +94,7 @@ def test_sequential_keeps_every_frame_in_order_when_it_catches_up() -> None:
     sink.writable = True
     for i in range(12, 15):
         _publish(hub, clock, i)
-    got = _frames(sink)
+    got = frame_messages(sink)
     assert [m["seq"] for m in got] == list(range(15))
     assert all(m["dropped"] == 0 for m in got)
 
@@ -128,17 +110,17 @@ def test_sequential_counts_what_the_ring_overwrote() -> None:
     for i in range(1, 21):
         _publish(hub, clock, i)
     assert hooks == [1]  # asked its publisher once, not once per frame
-    assert [m["seq"] for m in _frames(sink)] == [0]
+    assert [m["seq"] for m in frame_messages(sink)] == [0]
     sink.writable = True
     assert hub.catch_up(h) is True
-    got = _frames(sink)
+    got = frame_messages(sink)
     seqs = [m["seq"] for m in got]
     # the ring holds positions 13-20: frames 1-12 are gone and said so
     assert seqs == [0, *range(13, 21)]
     assert got[1]["dropped"] == 12
     assert sum(m["dropped"] for m in got) == 12
     _publish(hub, clock, 21)
-    assert _frames(sink)[-1]["seq"] == 21
+    assert frame_messages(sink)[-1]["seq"] == 21
     assert hub.subscriber_statistics(h)["dropped"] == 12
 
 
@@ -152,9 +134,9 @@ def test_sequential_catch_up_stops_when_the_transport_fills_again() -> None:
         _publish(hub, clock, i)
     sink.writable = True
     assert hub.catch_up(h, limit=4) is False
-    assert [m["seq"] for m in _frames(sink)] == [0, 1, 2, 3]
+    assert [m["seq"] for m in frame_messages(sink)] == [0, 1, 2, 3]
     assert hub.catch_up(h) is True
-    assert [m["seq"] for m in _frames(sink)] == list(range(10))
+    assert [m["seq"] for m in frame_messages(sink)] == list(range(10))
 
 
 def test_decimation_on_a_fixed_grid() -> None:
@@ -168,9 +150,9 @@ def test_decimation_on_a_fixed_grid() -> None:
             hub.subscribe(hub.parse("rate=30&format=msgpack"), c)
         if i == 362:
             hub.subscribe(hub.parse(""), full)
-    frames_a = [m["frame"] for m in _frames(a)]
-    frames_b = [m["frame"] for m in _frames(b)]
-    frames_c = [m["frame"] for m in _frames(c)]
+    frames_a = [m["frame"] for m in frame_messages(a)]
+    frames_b = [m["frame"] for m in frame_messages(b)]
+    frames_c = [m["frame"] for m in frame_messages(c)]
     assert frames_a == frames_b
     assert set(frames_c) <= set(frames_a)
     assert frames_c == [f for f in frames_a if f > 217]
@@ -179,8 +161,8 @@ def test_decimation_on_a_fixed_grid() -> None:
     assert {f % 4 for f in settled} == {0}
     early = [f for f in frames_a if f < 121]  # before: by arrival time, about 30 Hz
     assert 29 <= len(early) <= 31
-    assert all(m["dropped"] == 0 for m in _frames(a))
-    assert len(_frames(full)) == 37
+    assert all(m["dropped"] == 0 for m in frame_messages(a))
+    assert len(frame_messages(full)) == 37
 
 
 def test_preroll_sends_recent_frames_first() -> None:
@@ -190,10 +172,10 @@ def test_preroll_sends_recent_frames_first() -> None:
     for policy in ("latest", "sequential"):
         sink = MemorySink()
         hub.subscribe(hub.parse(f"preroll=4&policy={policy}"), sink)
-        assert [m["seq"] for m in _frames(sink)] == [6, 7, 8, 9]
+        assert [m["seq"] for m in frame_messages(sink)] == [6, 7, 8, 9]
     _publish(hub, clock, 10)
     for rec in hub.subscribers():
-        assert [m["seq"] for m in _frames(rec.sink)][-1] == 10  # type: ignore[arg-type]
+        assert [m["seq"] for m in frame_messages(rec.sink)][-1] == 10  # type: ignore[arg-type]
 
 
 def test_preroll_of_one_avatar() -> None:
@@ -204,7 +186,7 @@ def test_preroll_of_one_avatar() -> None:
     hub.subscribe(hub.parse("preroll=2&avatar=1"), sink)
     _publish(hub, clock, 10, avatar=0)
     _publish(hub, clock, 11, avatar=1)
-    got = _frames(sink)
+    got = frame_messages(sink)
     assert [(m["avatar"], m["seq"]) for m in got] == [(1, 3), (1, 4), (1, 5)]
 
 
@@ -216,11 +198,11 @@ def test_avatar_filter_and_per_avatar_seq() -> None:
     hub.subscribe(hub.parse(""), every)
     for i in range(6):
         _publish(hub, clock, i, avatar=i % 2)
-    assert [m["seq"] for m in _frames(one)] == [0, 1, 2]
-    assert {m["avatar"] for m in _frames(one)} == {1}
-    assert {m["name"] for m in _frames(named)} == {"Avatar00"}
-    assert len(_frames(every)) == 6
-    assert all(m["dropped"] == 0 for m in _frames(one))
+    assert [m["seq"] for m in frame_messages(one)] == [0, 1, 2]
+    assert {m["avatar"] for m in frame_messages(one)} == {1}
+    assert {m["name"] for m in frame_messages(named)} == {"Avatar00"}
+    assert len(frame_messages(every)) == 6
+    assert all(m["dropped"] == 0 for m in frame_messages(one))
 
 
 def test_state_stale_live_reconnecting_and_status_messages() -> None:
@@ -254,7 +236,7 @@ def test_frames_from_the_ring_are_not_presented_as_live_when_the_source_is_not()
     hub.set_source_state(SourceState.RECONNECTING, "gone")
     sink = MemorySink()
     hub.subscribe(hub.parse("preroll=3"), sink)
-    assert [m["source"] for m in _frames(sink)] == ["reconnecting"] * 3
+    assert [m["source"] for m in frame_messages(sink)] == ["reconnecting"] * 3
 
 
 def test_stale_bound_follows_the_rate_by_default() -> None:
@@ -279,7 +261,7 @@ def test_stall_watchdog_closes_only_the_stuck_subscriber() -> None:
         hub.check_stalls(clock.now)
     assert stuck.closed == (CLOSE_TOO_SLOW, "subscriber too slow")
     assert fine.closed is None
-    assert len(_frames(fine)) == 180
+    assert len(frame_messages(fine)) == 180
     assert len(hub.subscribers()) == 1
     assert hub.statistics()["stalled_closed"] == 1
 
@@ -295,7 +277,7 @@ def test_a_failing_sink_costs_the_others_nothing() -> None:
         hub.subscribe(hub.parse(""), s)
     for i in range(3):
         _publish(hub, clock, i)
-    assert len(_frames(sinks[0])) == 3 and len(_frames(sinks[2])) == 3
+    assert len(frame_messages(sinks[0])) == 3 and len(frame_messages(sinks[2])) == 3
     assert sinks[1].closed is not None
     assert len(hub.subscribers()) == 2
 
@@ -315,7 +297,7 @@ def test_unsubscribe_and_statistics() -> None:
     hub.unsubscribe(ha)
     hub.unsubscribe(ha)
     _publish(hub, clock, 1)
-    assert len(_frames(a)) == 1 and len(_frames(b)) == 2
+    assert len(frame_messages(a)) == 1 and len(frame_messages(b)) == 2
     assert hub.statistics()["groups"] == 1
 
 
@@ -371,7 +353,7 @@ def test_memory_follows_the_subscribers_there_are() -> None:
         sink = MemorySink()
         h = hub.subscribe(hub.parse(f"bones={k % 21}&rate={k + 1}"), sink)
         _publish(hub, clock, k)
-        assert len(_frames(sink)) == 1
+        assert len(frame_messages(sink)) == 1
         hub.unsubscribe(h)
     assert hub._variant_ids == {}
     assert hub._contract_ids == {}
@@ -381,7 +363,7 @@ def test_memory_follows_the_subscribers_there_are() -> None:
     sink = MemorySink()
     hub.subscribe(hub.parse("bones=0&rate=1"), sink)
     _publish(hub, clock, 60)
-    (msg,) = _frames(sink)
+    (msg,) = frame_messages(sink)
     assert msg["frame"] == 60 and len(msg["position"]) == 1  # type: ignore[arg-type]
 
 
@@ -398,7 +380,7 @@ def test_many_subscribers_falling_behind_at_once() -> None:
         s.writable = True
     _publish(hub, clock, 2)
     for i, s in enumerate(sinks):
-        got = [(m["seq"], m["dropped"]) for m in _frames(s)]
+        got = [(m["seq"], m["dropped"]) for m in frame_messages(s)]
         assert got == ([(0, 0), (2, 1)] if i % 2 == 0 else [(0, 0), (1, 0), (2, 0)])
     stats = {r.id: hub.subscriber_statistics(r) for r in hub.subscribers()}
     assert sorted(st["sent"] for st in stats.values()) == [2] * 20 + [3] * 20
@@ -431,7 +413,7 @@ def test_several_closing_at_once_beside_a_slow_one() -> None:
     _publish(hub, clock, 1)
     slow.writable = True
     _publish(hub, clock, 2)
-    assert [(m["seq"], m["dropped"]) for m in _frames(slow)] == [(0, 0), (2, 1)]
+    assert [(m["seq"], m["dropped"]) for m in frame_messages(slow)] == [(0, 0), (2, 1)]
     assert len(hub.subscribers()) == 1
     assert hub.statistics()["groups"] == 1
 
@@ -447,7 +429,7 @@ def test_a_subscriber_that_drained_while_the_source_stalled_is_not_closed() -> N
     assert hub.check_stalls(clock.now + 5.0) == []
     assert sink.closed is None
     _publish(hub, clock, 700)
-    assert [(m["seq"], m["dropped"]) for m in _frames(sink)] == [(0, 0), (2, 1)]
+    assert [(m["seq"], m["dropped"]) for m in frame_messages(sink)] == [(0, 0), (2, 1)]
 
 
 def test_a_source_changing_its_bone_count_costs_only_the_impossible_variant(
@@ -461,7 +443,7 @@ def test_a_source_changing_its_bone_count_costs_only_the_impossible_variant(
         frame, raw = make_frame(i, bones=59 if i < 2 else 21)
         clock.now = 1000.0 + i / RATE
         hub.publish(frame, raw, clock.now, "binary")
-    assert len(_frames(body)) == 5
-    assert len(_frames(fingers)) == 2
+    assert len(frame_messages(body)) == 5
+    assert len(frame_messages(fingers)) == 2
     assert hub.encode_errors == 3
     assert sum("rendering" in r.getMessage() for r in caplog.records) == 1

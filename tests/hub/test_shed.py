@@ -4,32 +4,13 @@ subscribers get only the newest of them, told in ``dropped`` how many they misse
 
 from __future__ import annotations
 
-import msgpack
-import orjson
 import pytest
 
 from relay.hub import Hub
 from relay.protocol.binary import BinaryDecoder
 from relay.ring import Ring
 from relay.sources.stream import SUPERSEDE_AFTER, StreamCounters, StreamFeeder
-from tests.hub.frames import MemorySink, make_frame
-
-
-class Clock:
-    def __init__(self) -> None:
-        self.now = 1000.0
-
-    def __call__(self) -> float:
-        return self.now
-
-
-def frames_of(sink: MemorySink) -> list[dict[str, object]]:
-    out = []
-    for chunk in sink.chunks:
-        msg = msgpack.unpackb(chunk) if chunk[:1] != b"{" else orjson.loads(chunk)
-        if msg["type"] == "frame":
-            out.append(msg)
-    return out
+from tests.hub.frames import Clock, MemorySink, frame_messages, make_frame
 
 
 class Relay:
@@ -64,12 +45,12 @@ def test_a_read_of_many_frames_sends_latest_subscribers_only_the_newest() -> Non
     relay.read(1)
     burst = relay.read(6)
     relay.read(1)
-    got = frames_of(latest)
+    got = frame_messages(latest)
     assert [m["frame"] for m in got] == [0, burst[-1], burst[-1] + 1]
     assert [m["dropped"] for m in got] == [0, 5, 0]
     # seq numbers stay those of the ring: the gap shows in seq as well
     assert [m["seq"] for m in got] == [0, 6, 7]
-    seq = frames_of(sequential)
+    seq = frame_messages(sequential)
     assert [m["frame"] for m in seq] == list(range(8))
     assert all(m["dropped"] == 0 for m in seq)
     assert relay.hub.frames_shed == 5
@@ -88,7 +69,7 @@ def test_a_few_frames_per_read_are_all_sent() -> None:
     relay.hub.subscribe(relay.hub.parse("format=msgpack"), sink)
     for _ in range(5):
         relay.read(SUPERSEDE_AFTER - 1)
-    got = frames_of(sink)
+    got = frame_messages(sink)
     assert [m["frame"] for m in got] == list(range(5 * (SUPERSEDE_AFTER - 1)))
     assert all(m["dropped"] == 0 for m in got)
     assert relay.hub.frames_shed == 0
@@ -99,7 +80,7 @@ def test_avatars_are_judged_apart() -> None:
     sink = MemorySink()
     relay.hub.subscribe(relay.hub.parse("format=json"), sink)
     relay.read(4, avatars=(0, 1))
-    got = frames_of(sink)
+    got = frame_messages(sink)
     # the newest frame of each avatar; dropped counts what this subscriber's stream
     # missed since its previous message, over both avatars (as for a slow subscriber)
     assert [(m["avatar"], m["frame"]) for m in got] == [(0, 3), (1, 3)]
@@ -107,7 +88,7 @@ def test_avatars_are_judged_apart() -> None:
     one = MemorySink()
     relay.hub.subscribe(relay.hub.parse("format=json&avatar=1"), one)
     relay.read(4, avatars=(0, 1))
-    assert [(m["avatar"], m["frame"], m["dropped"]) for m in frames_of(one)] == [(1, 7, 3)]
+    assert [(m["avatar"], m["frame"], m["dropped"]) for m in frame_messages(one)] == [(1, 7, 3)]
 
 
 def test_a_subscriber_that_also_cannot_write_is_told_every_frame_it_missed() -> None:
@@ -120,8 +101,8 @@ def test_a_subscriber_that_also_cannot_write_is_told_every_frame_it_missed() -> 
     relay.read(6)  # five skipped, and the newest does not fit into slow's buffer
     slow.writable = True
     relay.read(1)
-    assert [m["dropped"] for m in frames_of(fast)] == [0, 5, 0]
-    got = frames_of(slow)
+    assert [m["dropped"] for m in frame_messages(fast)] == [0, 5, 0]
+    got = frame_messages(slow)
     assert [m["frame"] for m in got] == [0, 7]
     assert [m["dropped"] for m in got] == [0, 6]
     assert relay.hub.subscriber_statistics(h_slow)["dropped"] == 6

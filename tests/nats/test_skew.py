@@ -8,21 +8,14 @@ import pytest
 from relay.hub import Hub
 from relay.protocol.binary import encode_frame
 from relay.sources.base import SourceState
+from tests.hub.frames import Clock
 
 from .test_envelope import make_frame
 
 
-class Clock:
-    def __init__(self) -> None:
-        self.now = 2_000_000.0
-
-    def __call__(self) -> float:
-        return self.now
-
-
 @pytest.mark.parametrize("skew", [-3.0, 0.0, 2.0])
 def test_relayed_frames_are_not_stale_whatever_the_clocks(skew: float) -> None:
-    clock = Clock()
+    clock = Clock(2_000_000.0)
     hub = Hub(clock=clock)
     for seq in range(240):
         clock.now += 1 / 120
