@@ -70,10 +70,11 @@ def wire_of(raw: bytes) -> Wire:
     return "binary" if raw[:1] == b"\xff" else "text"
 
 
-SUPERSEDE_AFTER = 3
-"""Frames of one avatar in one read from which all but the newest are not sent live: at
-120 Hz the relay is then at least two frame intervals behind its source, and doing every
-frame's work would keep it behind (``Hub.publish``, ``live=False``)."""
+SUPERSEDE_AFTER = 6
+"""Frames of one avatar in one read from which all but the newest are not sent live
+(``Hub.publish``, ``live=False``): at 120 Hz the relay is then at least 40 ms behind its
+source, and doing every frame's work would keep it behind. Shorter hiccups (a time slice
+lost to another process, a garbage collection) still deliver every frame, a little late."""
 
 
 @dataclass

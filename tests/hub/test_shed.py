@@ -79,16 +79,19 @@ def test_avatars_are_judged_apart() -> None:
     relay = Relay()
     sink = MemorySink()
     relay.hub.subscribe(relay.hub.parse("format=json"), sink)
-    relay.read(4, avatars=(0, 1))
+    relay.read(SUPERSEDE_AFTER, avatars=(0, 1))
     got = frame_messages(sink)
     # the newest frame of each avatar; dropped counts what this subscriber's stream
     # missed since its previous message, over both avatars (as for a slow subscriber)
-    assert [(m["avatar"], m["frame"]) for m in got] == [(0, 3), (1, 3)]
-    assert [m["dropped"] for m in got] == [6, 0]
+    last = SUPERSEDE_AFTER - 1
+    assert [(m["avatar"], m["frame"]) for m in got] == [(0, last), (1, last)]
+    assert [m["dropped"] for m in got] == [2 * last, 0]
     one = MemorySink()
     relay.hub.subscribe(relay.hub.parse("format=json&avatar=1"), one)
-    relay.read(4, avatars=(0, 1))
-    assert [(m["avatar"], m["frame"], m["dropped"]) for m in frame_messages(one)] == [(1, 7, 3)]
+    relay.read(SUPERSEDE_AFTER, avatars=(0, 1))
+    assert [(m["avatar"], m["frame"], m["dropped"]) for m in frame_messages(one)] == [
+        (1, 2 * last + 1, last)
+    ]
 
 
 def test_a_subscriber_that_also_cannot_write_is_told_every_frame_it_missed() -> None:
