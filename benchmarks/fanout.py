@@ -30,7 +30,6 @@ from __future__ import annotations
 import json
 import os
 import queue
-import shutil
 import signal
 import socket
 import subprocess
@@ -207,29 +206,11 @@ LOADGEN = LoadgenChoice()
 
 
 def build_loadgen_c(out_dir: Path | None = None) -> Path | None:
-    """Compile ``loadgen.c`` with ``cc -O2`` into ``out_dir`` (default: the build directory
-    of ``wirelimit-c``), once: the binary is kept while it is newer than its source. None
-    without a compiler or when it does not compile (the compiler's errors go to stderr)."""
-    cc = shutil.which("cc") or shutil.which("gcc")
-    if cc is None:
-        return None
-    src = ROOT / "benchmarks" / "loadgen.c"
-    out = out_dir if out_dir is not None else WORK / "build"
-    out.mkdir(parents=True, exist_ok=True)
-    exe = out / "loadgen-c"
-    if exe.exists() and exe.stat().st_mtime >= src.stat().st_mtime:
-        return exe
-    # Compiled aside and renamed: a concurrent run never executes a half-written binary.
-    tmp = out / f".loadgen-c.{os.getpid()}"
-    res = subprocess.run(
-        [cc, "-O2", "-o", str(tmp), str(src), "-lm"], capture_output=True, text=True, check=False
-    )
-    if res.returncode != 0:
-        print(f"loadgen.c did not compile:\n{res.stderr}", file=sys.stderr)
-        tmp.unlink(missing_ok=True)
-        return None
-    os.replace(tmp, exe)
-    return exe
+    """Compile ``loadgen.c`` into ``out_dir`` (default: the build directory of
+    ``wirelimit-c``), as :func:`benchmarks.wirelimit.build_c` does."""
+    from benchmarks.wirelimit import build_c
+
+    return build_c(out_dir if out_dir is not None else WORK / "build", "loadgen", ("-lm",))
 
 
 def loadgen_command(name: str | None = None) -> tuple[str, list[str]]:

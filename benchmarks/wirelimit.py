@@ -25,6 +25,7 @@ import base64
 import contextlib
 import functools
 import hashlib
+import os
 import shutil
 import socket
 import struct
@@ -246,22 +247,28 @@ async def main_async(args: argparse.Namespace) -> None:
     await ingest(sender, args.source)
 
 
-def build_c(out_dir: Path) -> Path | None:
-    """Compile ``wirelimit.c`` with ``cc -O2`` into ``out_dir``; None without a compiler."""
+def build_c(out_dir: Path, name: str = "wirelimit", libs: tuple[str, ...] = ()) -> Path | None:
+    """Compile ``benchmarks/NAME.c`` with ``cc -O2`` into ``out_dir/NAME-c``, once: the
+    binary is kept while it is newer than its source. None without a compiler or when it
+    does not compile (the compiler's errors go to stderr)."""
     cc = shutil.which("cc") or shutil.which("gcc")
     if cc is None:
         return None
-    src = Path(__file__).with_name("wirelimit.c")
+    src = Path(__file__).with_name(f"{name}.c")
     out_dir.mkdir(parents=True, exist_ok=True)
-    exe = out_dir / "wirelimit-c"
+    exe = out_dir / f"{name}-c"
     if exe.exists() and exe.stat().st_mtime >= src.stat().st_mtime:
         return exe
+    # Compiled aside and renamed: a concurrent run never executes a half-written binary.
+    tmp = out_dir / f".{name}-c.{os.getpid()}"
     res = subprocess.run(
-        [cc, "-O2", "-o", str(exe), str(src)], capture_output=True, text=True, check=False
+        [cc, "-O2", "-o", str(tmp), str(src), *libs], capture_output=True, text=True, check=False
     )
     if res.returncode != 0:
-        print(f"wirelimit.c did not compile:\n{res.stderr}", file=sys.stderr)
+        print(f"{name}.c did not compile:\n{res.stderr}", file=sys.stderr)
+        tmp.unlink(missing_ok=True)
         return None
+    os.replace(tmp, exe)
     return exe
 
 

@@ -392,7 +392,7 @@ class Hub:
                 marks[gate.serial] = -1
         self._marks[entry.position % self.ring.max_frames] = (entry.position, marks)
         if not live:
-            self._shed(entry)
+            self._shed()
         for group in tuple(self._group_list):  # a delivery may end a group
             if group.gate in passed and group.key in self._groups:
                 if live:
@@ -633,18 +633,27 @@ class Hub:
             except Exception:
                 logger.exception("subscriber %d: catch-up request failed", rec.id)
 
-    def _fell_behind(self, rec: Subscriber, entry: Entry, now: float, shed: int = 0) -> None:
-        """``rec`` (up to date so far) could not take ``entry``; ``shed`` frames before it
-        were skipped (and counted as dropped only in the message ``rec`` missed)."""
-        group = rec.group
-        # It had every frame this group passed before this one but the shed ones.
-        rec.sent_extra += group.frames - 1 - rec.base_frames
-        rec.bytes_extra += group.bytes - group.last_len - rec.base_bytes
-        if shed:
-            rec.dropped -= shed  # reported above for the whole list; it never got them
-            self.frames_dropped -= shed
-        rec.last_cum = group.gate.cum - 1 - shed
+    def _off_live(self, rec: Subscriber, entry: Entry, frames: int, size: int, cum: int) -> None:
+        """``rec`` (off the up-to-date list already) had the group's first ``frames``
+        frames (``size`` bytes), ``cum`` its gate count of the last it got."""
+        rec.sent_extra += frames - rec.base_frames
+        rec.bytes_extra += size - rec.base_bytes
+        rec.last_cum = cum
         rec.last_t = entry.t
+
+    def _from_ring(self, rec: Subscriber, entry: Entry) -> None:
+        """A sequential ``rec`` continues from ``entry`` in the ring (:meth:`catch_up`)."""
+        rec.cursor = entry.position
+        self._join(rec, BEHIND)
+        self._request_catch_up(rec)
+
+    def _fell_behind(self, rec: Subscriber, entry: Entry, now: float, shed: int = 0) -> None:
+        """``rec`` (up to date so far) could not take ``entry``, nor the ``shed`` frames
+        skipped before it."""
+        group = rec.group
+        # It had every frame this group delivered before this one.
+        cum = group.gate.cum - 1 - shed
+        self._off_live(rec, entry, group.frames - 1, group.bytes - group.last_len, cum)
         rec.blocked_since = now
         rec.episodes += 1
         logger.warning(
@@ -653,9 +662,7 @@ class Hub:
             rec.peer or group.framing.key,
         )
         if rec.subscription.policy == "sequential":
-            rec.cursor = entry.position
-            self._join(rec, BEHIND)
-            self._request_catch_up(rec)
+            self._from_ring(rec, entry)
         else:
             self._join(rec, DIRTY)
 
@@ -726,7 +733,7 @@ class Hub:
 
     # -- the live path ---------------------------------------------------------------------
 
-    def _shed(self, entry: Entry) -> None:
+    def _shed(self) -> None:
         self.frames_shed += 1
         now = self._now()
         if now - self._shed_logged >= 10.0:
@@ -746,13 +753,8 @@ class Hub:
         sequential = [r for r in group.clean if r.subscription.policy == "sequential"]
         for rec in sequential:
             group.clean.remove(rec)
-            rec.sent_extra += group.frames - rec.base_frames
-            rec.bytes_extra += group.bytes - rec.base_bytes
-            rec.last_cum = group.gate.cum - 1
-            rec.last_t = entry.t
-            rec.cursor = entry.position
-            self._join(rec, BEHIND)
-            self._request_catch_up(rec)
+            self._off_live(rec, entry, group.frames, group.bytes, group.gate.cum - 1)
+            self._from_ring(rec, entry)
 
     def _deliver(self, group: _Group, entry: Entry) -> None:
         shed, group.shed = group.shed, 0
@@ -771,9 +773,6 @@ class Hub:
         group.bytes += n
         group.last_len = n
         clean = group.clean
-        if shed:
-            for rec in clean:
-                self._report_dropped(rec, shed)
         missed: list[Subscriber] = []
         broken: list[Subscriber] = []
         # The inner loop: one prebuilt bytes object, a plain list, two calls each.
@@ -786,6 +785,11 @@ class Hub:
             except Exception:
                 broken.append(rec)
         sent = len(clean) - len(missed) - len(broken)
+        if shed:  # what the frame's dropped told those that got it
+            failed = {id(rec) for rec in missed} | {id(rec) for rec in broken}
+            for rec in clean:
+                if id(rec) not in failed:
+                    self._report_dropped(rec, shed)
         now = self._now()
         if group.dirty:
             sent += self._deliver_dirty(group, entry, now)

@@ -122,6 +122,7 @@ class StreamFeeder:
         self.decoder = decoder
         self.counters = counters
         self.listener = listener
+        self._sheds = bool(getattr(sink, "sheds_superseded", False))
         self.frames = 0
         """Frames this stream delivered (a connection that delivered frames resets the
         backoff)."""
@@ -141,7 +142,7 @@ class StreamFeeder:
         """Per avatar, the position of its newest frame in ``events``, when one avatar has
         at least ``SUPERSEDE_AFTER`` frames in this one read and the sink can skip the
         older ones (the hub); else None (every frame is published live)."""
-        if len(events) < SUPERSEDE_AFTER or not getattr(self.sink, "sheds_superseded", False):
+        if len(events) < SUPERSEDE_AFTER or not self._sheds:
             return None
         count: dict[int, int] = {}
         newest: dict[int, int] = {}
