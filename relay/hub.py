@@ -41,6 +41,7 @@ from typing import Any, Protocol
 
 from relay import __version__, formats
 from relay.coords import Contract, Converted, Converter, Export, describe
+from relay.fanout import DirectPath, SendAll, send_all
 from relay.model import Frame
 from relay.ring import Entry, Ring, matches_avatar
 from relay.skeleton import Skeleton, SkeletonVariant, get_skeleton
@@ -93,6 +94,8 @@ class Subscriber:
     write: Callable[[bytes], None] = field(repr=False)
     can_write: Callable[[], bool] = field(repr=False)
     catch_up_hook: Callable[[], None] | None = field(repr=False, default=None)
+    direct: DirectPath | None = field(repr=False, default=None)
+    """The sink's socket for the C fan-out (:mod:`relay.fanout`), None for Python writes."""
     gone: Callable[[], bool] | None = field(repr=False, default=None)
     state: str = CLEAN
     last_cum: int | None = None
@@ -527,6 +530,7 @@ class Hub:
             can_write=sink.can_write,
             catch_up_hook=getattr(sink, "request_catch_up", None),
             gone=getattr(sink, "is_gone", None),
+            direct=getattr(sink, "direct_path", None) if send_all is not None else None,
         )
         self._next_id += 1
         self._subscribers[rec.id] = rec
@@ -775,8 +779,10 @@ class Hub:
         clean = group.clean
         missed: list[Subscriber] = []
         broken: list[Subscriber] = []
+        fanout = send_all
+        rest = clean if fanout is None else _send_direct(fanout, clean, data, broken)
         # The inner loop: one prebuilt bytes object, a plain list, two calls each.
-        for rec in clean:
+        for rec in rest:
             try:
                 if rec.can_write():
                     rec.write(data)
@@ -1062,6 +1068,36 @@ class Hub:
                 "sum": self.latency_sum,
             },
         }
+
+
+def _send_direct(
+    fanout: SendAll, clean: list[Subscriber], data: bytes, broken: list[Subscriber]
+) -> list[Subscriber]:
+    """The C fan-out: ``data`` to every subscriber whose socket may be written
+    directly, in one call; the others are returned for the Python loop. A socket that
+    took only part of the frame (or none, or failed) gets the rest through its
+    transport, which queues it or reports the error, as its own write would."""
+    fds: list[int] = []
+    paths: list[DirectPath] = []
+    rest: list[Subscriber] = []
+    for rec in clean:
+        path = rec.direct
+        if path is not None and (path.direct or path.recheck()):
+            fds.append(path.fd)
+            paths.append(path)
+        else:
+            rest.append(rec)
+    if not fds:
+        return rest
+    incomplete = fanout(fds, data)
+    if incomplete:
+        view = memoryview(data)
+        for i, taken in incomplete:
+            try:
+                paths[i].handoff(view[taken:] if taken > 0 else data)
+            except Exception:
+                broken.extend(rec for rec in clean if rec.direct is paths[i])
+    return rest
 
 
 def _nominal(rate: float | None) -> float | None:

@@ -28,10 +28,12 @@ import logging
 import socket
 import ssl as ssl_module
 from collections.abc import Callable, Mapping
+from typing import cast
 
 import orjson
 
 from relay import formats
+from relay.fanout import DirectPath
 from relay.hub import CLOSE_TOO_SLOW, Hub, Subscriber
 from relay.security import AccessPolicy, Refusal, Ticket
 from relay.subscription import Subscription, SubscriptionError
@@ -78,6 +80,8 @@ class _TcpSubscriber(asyncio.Protocol):
         self._timer: asyncio.TimerHandle | None = None
         self._again: asyncio.Handle | None = None
         self._closing: Callable[[], bool] = _always
+        self.direct_path: DirectPath | None = None
+        """The socket for the hub's C fan-out (None: TLS, or the module not built)."""
 
     # -- the hub's sink ------------------------------------------------------------------
 
@@ -91,7 +95,18 @@ class _TcpSubscriber(asyncio.Protocol):
         own ``write`` once connected)."""
         self.write(data)
 
+    def _write_queued(self, data: bytes) -> None:
+        path = self.direct_path
+        if path is not None:
+            path.direct = False
+        self.transport.write(data)  # type: ignore[union-attr]
+
+    def _not_direct(self) -> None:
+        if self.direct_path is not None:
+            self.direct_path.direct = False  # rechecked before the next direct write
+
     def write(self, data: bytes) -> None:
+        self._not_direct()
         transport = self.transport
         if transport is not None and not transport.is_closing():
             transport.write(data)
@@ -104,6 +119,7 @@ class _TcpSubscriber(asyncio.Protocol):
         if transport is None:
             return
         self._writable = False
+        self._not_direct()
         if code == CLOSE_TOO_SLOW:
             logger.info("TCP subscriber %s aborted: %s", self.peer, reason)
             transport.abort()
@@ -116,10 +132,14 @@ class _TcpSubscriber(asyncio.Protocol):
     # -- asyncio.Protocol ----------------------------------------------------------------
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        assert isinstance(transport, asyncio.Transport)
-        self.transport = transport
-        self.write_unchecked = transport.write  # type: ignore[method-assign]
+        # a stream transport (asyncio's or uvloop's: uvloop's do not subclass asyncio's)
+        self.transport = transport = cast(asyncio.Transport, transport)
         self._closing = transport.is_closing
+        self.direct_path = DirectPath.of(transport, self.can_write)
+        # the hub's frame write: the transport's own (or one that also ends direct writes)
+        self.write_unchecked = (  # type: ignore[method-assign]
+            transport.write if self.direct_path is None else self._write_queued
+        )
         peername = transport.get_extra_info("peername")
         self.peer = ":".join(str(p) for p in peername[:2]) if peername else "?"
         listener = self.listener
@@ -178,13 +198,16 @@ class _TcpSubscriber(asyncio.Protocol):
 
     def pause_writing(self) -> None:
         self._writable = False
+        self._not_direct()
 
     def resume_writing(self) -> None:
         self._writable = self.handle is not None
+        self._not_direct()
         self._catch_up()
 
     def connection_lost(self, exc: Exception | None) -> None:
         self._writable = False
+        self._not_direct()
         for handle in (self._timer, self._again):
             if handle is not None:
                 handle.cancel()
@@ -263,6 +286,7 @@ class _TcpSubscriber(asyncio.Protocol):
         transport = self.transport
         if transport is None or transport.is_closing():
             return
+        self._not_direct()
         transport.write(_error_line(message))
         transport.close()
 

@@ -46,6 +46,7 @@ from websockets.http11 import Request, Response
 from websockets.protocol import OPEN
 
 from relay import formats
+from relay.fanout import DirectPath
 from relay.hub import Hub, Subscriber
 from relay.publish.http import DEFAULT_STATIC, HttpRoutes, json_reply
 from relay.publish.tcp import set_send_buffer
@@ -78,6 +79,8 @@ class _RelayConnection(ServerConnection):
                 and self.protocol.state is OPEN
                 and not self.transport.is_closing()
             )
+            if sink.direct_path is not None:
+                sink.direct_path.direct = False  # rechecked before the next direct write
 
     def send_data(self) -> None:
         super().send_data()
@@ -115,6 +118,7 @@ class WebSocketSink:
         "_transport",
         "catch_up_wanted",
         "close_request",
+        "direct_path",
         "ended",
         "ok",
         "peer",
@@ -135,9 +139,14 @@ class WebSocketSink:
         current by :class:`_RelayConnection` (the server's ``write_limit`` is the bound:
         the transport pauses the connection as soon as its buffer goes above it, and
         resumes it below a quarter)."""
-        self.write_unchecked = self._transport.write
+        self.direct_path = DirectPath.of(self._transport, self.can_write)
+        """The socket for the hub's C fan-out (None: TLS, or the module not built)."""
+        self.write_unchecked: Callable[[bytes], None] = (
+            self._transport.write if self.direct_path is None else self._write_queued
+        )
         """For frames, right after ``can_write()`` said yes (the hub's inner loop): the
-        transport's own write, one Python call less per subscriber and frame."""
+        transport's own write, one Python call less per subscriber and frame (with a
+        direct path, one that also ends direct writes until the transport is empty)."""
         if isinstance(conn, _RelayConnection):
             conn.relay_sink = self
             conn._refresh()
@@ -149,8 +158,16 @@ class WebSocketSink:
         transport that failed a send and has not told the connection yet."""
         return self.ok and not self._closing()
 
+    def _write_queued(self, data: bytes) -> None:
+        path = self.direct_path
+        if path is not None:
+            path.direct = False
+        self._transport.write(data)
+
     def write(self, data: bytes) -> None:
         """Write one whole, prebuilt frame (dropped if the connection is not open)."""
+        if self.direct_path is not None:
+            self.direct_path.direct = False
         if (
             self._protocol.state is OPEN
             and self._conn.send_in_progress is None

@@ -1,0 +1,101 @@
+"""Direct writes: one prebuilt frame to many sockets in one C call (``relay._fanout``).
+
+The hub's live path writes the same bytes to every subscriber of a variant. Through the
+event loop each write is a Python call into the transport (``transport.write``: about
+1 us of checks and bookkeeping on top of the kernel's send). With the optional C module
+the hub hands the whole list of sockets to :func:`send_all`, which loops over them with
+the GIL released once.
+
+Writing to a transport's socket behind its back is only right while nothing else is
+queued for that socket. A :class:`DirectPath` is a sink's promise of exactly that:
+
+- ``direct`` is True only after :meth:`DirectPath.recheck` found the sink writable (open,
+  under its bound, not closing) and its transport's write buffer empty;
+- the sink clears it on everything that may queue bytes or change its state (any write of
+  its own, flow control, the peer's bytes, closing), so the next frame rechecks;
+- a socket that did not take the whole frame gets the rest through the transport
+  (:meth:`DirectPath.handoff`), which buffers it (or reports the socket's error) as it
+  would have for its own write, and the path is not direct until that buffer is empty.
+
+Only plain TCP sockets qualify: a TLS transport encrypts in user space, so its socket is
+never written directly. ``RELAY_C_FANOUT=0`` in the environment turns the C path off (the
+pure-Python write path then serves every subscriber, as it does when the module was not
+built).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import os
+import socket
+from collections.abc import Callable, Sequence
+from typing import cast
+
+logger = logging.getLogger(__name__)
+
+SendAll = Callable[[Sequence[int], bytes], list[tuple[int, int]]]
+
+ENV_SWITCH = "RELAY_C_FANOUT"
+
+
+def _load() -> tuple[SendAll | None, str]:
+    if os.environ.get(ENV_SWITCH, "1").strip().lower() in ("0", "off", "no", "false"):
+        return None, f"off ({ENV_SWITCH}=0)"
+    try:
+        from relay._fanout import send_all as fn
+    except ImportError:
+        return None, "not built (no C compiler at install): Python writes"
+    return fn, "C"
+
+
+send_all, MODE = _load()
+"""The C fan-out (None: not built, or turned off) and how the relay writes frames."""
+
+
+class DirectPath:
+    """A sink's socket for :func:`send_all`, and whether it may be written directly now."""
+
+    __slots__ = ("_buffered", "_can_write", "_write", "direct", "fd")
+
+    def __init__(self, fd: int, transport: asyncio.WriteTransport, can_write: Callable[[], bool]):
+        self.fd = fd
+        self.direct = False
+        self._can_write = can_write
+        self._buffered = transport.get_write_buffer_size
+        self._write = transport.write
+
+    def recheck(self) -> bool:
+        """Writable and nothing queued in the transport: direct writes may go on."""
+        self.direct = self._can_write() and self._buffered() == 0
+        return self.direct
+
+    def handoff(self, rest: bytes | memoryview) -> None:
+        """The part of a frame the socket did not take: the transport queues it."""
+        self.direct = False
+        self._write(rest)
+
+    @classmethod
+    def of(
+        cls, transport: asyncio.BaseTransport, can_write: Callable[[], bool]
+    ) -> DirectPath | None:
+        """The direct path of a plain TCP transport; None for TLS, non-sockets, or when
+        the C module is not there."""
+        if send_all is None:
+            return None
+        if (
+            transport.get_extra_info("sslcontext") is not None
+            or transport.get_extra_info("ssl_object") is not None
+        ):
+            return None
+        sock = transport.get_extra_info("socket")
+        if sock is None or getattr(sock, "type", None) != socket.SOCK_STREAM:
+            return None
+        write = getattr(transport, "write", None)
+        size = getattr(transport, "get_write_buffer_size", None)
+        if write is None or size is None:
+            return None
+        fd = sock.fileno()
+        if fd < 0:
+            return None
+        return cls(fd, cast(asyncio.WriteTransport, transport), can_write)

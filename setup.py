@@ -1,0 +1,7 @@
+"""The optional C speedup ``relay._fanout`` (the hub's one-call fan-out of a frame to many
+sockets). Everything else is in pyproject.toml. ``optional=True``: without a C compiler
+the install still succeeds and the relay uses its pure-Python write path."""
+
+from setuptools import Extension, setup
+
+setup(ext_modules=[Extension("relay._fanout", ["relay/_fanout.c"], optional=True)])
