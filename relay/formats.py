@@ -62,6 +62,33 @@ class Payload:
         return self.prefix + _double.pack(dropped) + self.suffix
 
 
+_F32_BE = np.dtype(">f4")
+
+
+def _array_header(n: int) -> bytes:
+    if n < 16:
+        return bytes((0x90 | n,))
+    if n < 65536:
+        return b"\xdc" + n.to_bytes(2, "big")
+    return b"\xdd" + n.to_bytes(4, "big")
+
+
+def pack_rows(array: np.ndarray) -> bytes:
+    """A 2-D float array as msgpack's array of arrays of float32, byte for byte what
+    ``Packer(use_single_float=True).pack(array.tolist())`` writes, without the Python
+    floats: every value is ``0xca`` and its 4 big-endian bytes, every row of fewer than 16
+    values a one-byte header, so the rows are one fixed-stride numpy buffer."""
+    rows, cols = array.shape
+    if cols >= 16:
+        return _single.pack(array.tolist())
+    out = np.empty((rows, 1 + 5 * cols), np.uint8)
+    out[:, 0] = 0x90 | cols
+    cells = out[:, 1:].reshape(rows, cols, 5)
+    cells[:, :, 0] = 0xCA
+    cells[:, :, 1:] = array.astype(_F32_BE).view(np.uint8).reshape(rows, cols, 4)
+    return _array_header(rows) + out.tobytes()
+
+
 def _columns(
     data: np.ndarray, bones: tuple[int, ...] | None, fields: tuple[str, ...]
 ) -> list[tuple[str, np.ndarray]]:
@@ -123,9 +150,9 @@ def render(
         parts = [_double.pack(key) + _double.pack(value) for key, value in head]
         rest = [_double.pack("source") + _double.pack(state)]
         for name, array in columns:
-            rest.append(_double.pack(name) + _single.pack(array.tolist()))
+            rest.append(_double.pack(name) + pack_rows(array))
         if euler is not None:
-            rest.append(_double.pack("euler") + _single.pack(euler.tolist()))
+            rest.append(_double.pack("euler") + pack_rows(euler))
         if contact is not None:
             rest.append(_double.pack("contact") + _single.pack(contact))
         header = _double.pack_map_header(len(parts) + 1 + len(rest))

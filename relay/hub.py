@@ -41,6 +41,7 @@ from typing import Any, Protocol
 
 from relay import __version__, formats
 from relay.coords import Contract, Converted, Converter, Export, describe
+from relay.fanout import MODE as FANOUT_MODE
 from relay.fanout import DirectPath, SendAll, send_all
 from relay.model import Frame
 from relay.ring import Entry, Ring, matches_avatar
@@ -296,6 +297,11 @@ class Hub:
         self.frames_dropped = 0
         self.frames_shed = 0
         """Frames not written live because a newer one came in the same read."""
+        self.direct_writes = 0
+        """Frames written by the C fan-out (relay.fanout), straight to the socket."""
+        self.handoffs = 0
+        """Of those, sockets that took part of a frame (or none): the rest went through
+        the transport."""
         self._shed_logged = -math.inf
         self.stalled_closed = 0
         self.encode_errors = 0
@@ -780,7 +786,7 @@ class Hub:
         missed: list[Subscriber] = []
         broken: list[Subscriber] = []
         fanout = send_all
-        rest = clean if fanout is None else _send_direct(fanout, clean, data, broken)
+        rest = clean if fanout is None else self._send_direct(fanout, clean, data, broken)
         # The inner loop: one prebuilt bytes object, a plain list, two calls each.
         for rec in rest:
             try:
@@ -829,6 +835,37 @@ class Hub:
             for rec in list(group.behind):
                 if rec.catch_up_hook is None:
                     self.catch_up(rec)
+
+    def _send_direct(
+        self, fanout: SendAll, clean: list[Subscriber], data: bytes, broken: list[Subscriber]
+    ) -> list[Subscriber]:
+        """The C fan-out: ``data`` to every subscriber whose socket may be written
+        directly, in one call; the others are returned for the Python loop. A socket that
+        took only part of the frame (or none, or failed) gets the rest through its
+        transport, which queues it or reports the error, as its own write would."""
+        fds: list[int] = []
+        paths: list[DirectPath] = []
+        rest: list[Subscriber] = []
+        for rec in clean:
+            path = rec.direct
+            if path is not None and (path.direct or path.recheck()):
+                fds.append(path.fd)
+                paths.append(path)
+            else:
+                rest.append(rec)
+        if not fds:
+            return rest
+        incomplete = fanout(fds, data)
+        self.direct_writes += len(fds)
+        if incomplete:
+            self.handoffs += len(incomplete)
+            view = memoryview(data)
+            for i, taken in incomplete:
+                try:
+                    paths[i].handoff(view[taken:] if taken > 0 else data)
+                except Exception:
+                    broken.extend(rec for rec in clean if rec.direct is paths[i])
+        return rest
 
     def _deliver_dirty(self, group: _Group, entry: Entry, now: float) -> int:
         """Skipping subscribers: the frame with their ``dropped`` if they can take it."""
@@ -1058,6 +1095,11 @@ class Hub:
             "frames_sent": self.frames_sent,
             "frames_dropped": self.frames_dropped,
             "frames_shed": self.frames_shed,
+            "fanout": {
+                "mode": FANOUT_MODE,
+                "direct_writes": self.direct_writes,
+                "handoffs": self.handoffs,
+            },
             "stalled_closed": self.stalled_closed,
             "encodes": dict(self.encodes),
             "encode_errors": self.encode_errors,
@@ -1068,36 +1110,6 @@ class Hub:
                 "sum": self.latency_sum,
             },
         }
-
-
-def _send_direct(
-    fanout: SendAll, clean: list[Subscriber], data: bytes, broken: list[Subscriber]
-) -> list[Subscriber]:
-    """The C fan-out: ``data`` to every subscriber whose socket may be written
-    directly, in one call; the others are returned for the Python loop. A socket that
-    took only part of the frame (or none, or failed) gets the rest through its
-    transport, which queues it or reports the error, as its own write would."""
-    fds: list[int] = []
-    paths: list[DirectPath] = []
-    rest: list[Subscriber] = []
-    for rec in clean:
-        path = rec.direct
-        if path is not None and (path.direct or path.recheck()):
-            fds.append(path.fd)
-            paths.append(path)
-        else:
-            rest.append(rec)
-    if not fds:
-        return rest
-    incomplete = fanout(fds, data)
-    if incomplete:
-        view = memoryview(data)
-        for i, taken in incomplete:
-            try:
-                paths[i].handoff(view[taken:] if taken > 0 else data)
-            except Exception:
-                broken.extend(rec for rec in clean if rec.direct is paths[i])
-    return rest
 
 
 def _nominal(rate: float | None) -> float | None:

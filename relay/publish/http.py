@@ -203,6 +203,17 @@ class _HubCollector:
             "Frames not sent live because a newer one came in the same read (relay behind)",
             value=s["frames_shed"],
         )
+        fanout = s["fanout"]
+        yield CounterMetricFamily(
+            "relay_direct_writes",
+            "Frame messages written by the C fan-out straight to the socket",
+            value=fanout["direct_writes"],
+        )
+        yield CounterMetricFamily(
+            "relay_direct_handoffs",
+            "Direct writes a socket took only part of; the rest queued in its transport",
+            value=fanout["handoffs"],
+        )
         yield CounterMetricFamily(
             "relay_subscribers_stalled",
             "Subscribers closed by the stall watchdog",

@@ -13,6 +13,7 @@ from websockets.frames import Opcode
 
 from relay import formats
 from relay.coords import Converted
+from relay.formats import pack_rows
 from relay.protocol.binary import encode_frame
 from relay.subscription import parse_subscription
 from tests.hub.frames import make_frame
@@ -153,3 +154,26 @@ def test_text_from_a_binary_source_is_the_codec_text_frame() -> None:
     )
     assert got.data == text.encode_text(f)
     assert not got.text
+
+
+@pytest.mark.parametrize(
+    "shape", [(59, 3), (59, 4), (21, 3), (1, 1), (15, 15), (16, 3), (70000, 2), (0, 3), (3, 0)]
+)
+def test_pack_rows_is_msgpacks_own_float32_packing_byte_for_byte(shape: tuple[int, int]) -> None:
+    rng = np.random.default_rng(sum(shape))
+    array = (rng.standard_normal(shape) * 1e3).astype(np.float32)
+    if array.size:
+        array.flat[0] = -0.0
+        array.flat[-1] = np.inf
+    reference = msgpack.Packer(use_single_float=True).pack(array.tolist())
+    assert pack_rows(array) == reference
+    assert msgpack.unpackb(pack_rows(array)) == msgpack.unpackb(reference)
+
+
+def test_pack_rows_of_float64_and_wide_rows_still_match() -> None:
+    rng = np.random.default_rng(7)
+    packer = msgpack.Packer(use_single_float=True)
+    wide = rng.standard_normal((4, 16)).astype(np.float32)  # no fixarray row header
+    assert pack_rows(wide) == packer.pack(wide.tolist())
+    doubles = rng.standard_normal((59, 3))  # rounded to float32, as msgpack does
+    assert pack_rows(doubles) == packer.pack(doubles.tolist())
