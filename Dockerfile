@@ -15,9 +15,15 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
 
 WORKDIR /src
-COPY pyproject.toml README.md ./
+COPY pyproject.toml setup.py README.md ./
 COPY relay ./relay
-RUN pip install . && rm -rf /src
+# gcc builds relay._fanout (the hub's C fan-out, setup.py) and leaves with the build.
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends gcc libc6-dev \
+    && pip install . \
+    && python -c "import relay.fanout as f; assert f.MODE == 'C', f.MODE" \
+    && apt-get purge -y --auto-remove gcc libc6-dev \
+    && rm -rf /var/lib/apt/lists/* /src
 
 # The default configuration binds 0.0.0.0 inside the container (stated in the file);
 # mount your own at /etc/relay/relay.toml.

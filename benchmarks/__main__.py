@@ -40,6 +40,15 @@ from benchmarks.fanout import (
 )
 
 MICRO = ("bench_codec", "bench_coords")
+
+
+def fanout_mode() -> str:
+    """How the relay processes started here write frames (they inherit the environment)."""
+    from relay.fanout import MODE
+
+    return MODE
+
+
 NATS = ("bench_nats",)
 """The NATS hop (issue 8): ingest relay -> nats-server -> edge relay, its own processes."""
 
@@ -346,6 +355,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     out: dict[str, Any] = {"machine": machine(), "quick": quick, "notes": []}
     notes: list[str] = out["notes"]
     notes.append(fanout.loadgen_note())
+    notes.append(f"relay fan-out: {fanout_mode()} (relay._fanout; RELAY_C_FANOUT=0 turns it off)")
 
     micro_rows: list[dict[str, object]] = []
     if enabled("micro"):

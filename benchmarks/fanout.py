@@ -27,6 +27,7 @@ figures from a few hundred subscribers on). ``RELAY_BENCH_LOADGEN=c|py`` (or
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import queue
@@ -662,8 +663,9 @@ def relay_costs(quick: bool = False) -> list[dict[str, object]]:
     lst.close()
 
     def drain() -> None:
-        while rx.recv(1 << 20):
-            pass
+        with contextlib.suppress(OSError):  # closed under it at the end
+            while rx.recv(1 << 20):
+                pass
 
     th = threading.Thread(target=drain, daemon=True)
     th.start()
@@ -694,8 +696,38 @@ def relay_costs(quick: bool = False) -> list[dict[str, object]]:
         tr.close()
         return best
 
+    def send_all_cost() -> float | None:
+        from relay.fanout import send_all
+
+        if send_all is None:
+            return None
+        fds = [tx.fileno()] * 50  # one call, 50 writes (the same socket: the same kernel work)
+        tx.setblocking(False)
+        best = float("inf")
+        try:
+            for _ in range(5):
+                c0 = time.thread_time()
+                written = 0
+                for _ in range(n // 50):
+                    written += len(fds)
+                    for _, taken in send_all(fds, message):  # the reader is behind
+                        if taken <= 0:
+                            written -= 1  # not written: not counted
+                            continue
+                        tx.setblocking(True)  # keep the stream whole for the next call
+                        tx.sendall(message[taken:])
+                        tx.setblocking(False)
+                best = min(best, (time.thread_time() - c0) / max(written, 1) * 1e6)
+                time.sleep(0.02)
+        finally:
+            tx.setblocking(True)
+        return best
+
     rows.append({"work": "socket.send 9.5 KB to loopback (kernel, per message)",
                  "us": round(send_cost(), 2)})  # fmt: skip
+    c_cost = send_all_cost()
+    rows.append({"work": "relay._fanout.send_all 9.5 KB, 50 sockets a call (per message)",
+                 "us": round(c_cost, 2) if c_cost is not None else "not built"})  # fmt: skip
     rows.append({"work": "transport.write 9.5 KB to loopback (asyncio + kernel)",
                  "us": round(asyncio.run(write_cost()), 2)})  # fmt: skip
     rx.close()

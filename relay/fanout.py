@@ -25,14 +25,14 @@ built).
 
 from __future__ import annotations
 
-import asyncio
-import logging
 import os
 import socket
 from collections.abc import Callable, Sequence
-from typing import cast
+from typing import TYPE_CHECKING, cast
 
-logger = logging.getLogger(__name__)
+if TYPE_CHECKING:
+    import asyncio
+
 
 SendAll = Callable[[Sequence[int], bytes], list[tuple[int, int]]]
 
@@ -98,4 +98,4 @@ class DirectPath:
         fd = sock.fileno()
         if fd < 0:
             return None
-        return cls(fd, cast(asyncio.WriteTransport, transport), can_write)
+        return cls(fd, cast("asyncio.WriteTransport", transport), can_write)

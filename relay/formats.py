@@ -22,6 +22,7 @@ so one framed ``bytes`` object is written to every subscriber of the variant.
 
 from __future__ import annotations
 
+import functools
 import struct
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -89,6 +90,60 @@ def pack_rows(array: np.ndarray) -> bytes:
     return _array_header(rows) + out.tobytes()
 
 
+@functools.lru_cache(maxsize=256)
+def _columns_plan(rows: int, fields: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray] | None:
+    """For :func:`pack_columns`: the constant bytes (keys, array headers, ``0xca`` float
+    markers) and, for every output byte, where it comes from in ``floats + constants``
+    (``floats``: the ``(rows, 16)`` big-endian float32 bytes). None: nothing to pack."""
+    names = [name for name in fields if name in FIELDS]
+    if not names:
+        return None
+    consts = bytearray()
+    index: list[np.ndarray] = []
+    base = rows * 16 * 4  # the constants follow the float bytes
+
+    def const(data: bytes) -> None:
+        index.append(np.arange(base + len(consts), base + len(consts) + len(data)))
+        consts.extend(data)
+
+    for name in names:
+        column = FIELDS[name]
+        start, stop, _ = column.indices(16)
+        cols = stop - start
+        const(_double.pack(name) + _array_header(rows))
+        if not rows:
+            continue
+        row_header = base + len(consts)
+        consts.extend((0x90 | cols, 0xCA))
+        marker = row_header + 1
+        # per row: header, then per value: marker and its 4 bytes
+        per_row = np.empty((rows, 1 + 5 * cols), np.intp)
+        per_row[:, 0] = row_header
+        cells = per_row[:, 1:].reshape(rows, cols, 5)
+        cells[:, :, 0] = marker
+        offsets = (np.arange(rows)[:, None] * 16 + start + np.arange(cols)[None, :]) * 4
+        cells[:, :, 1:] = offsets[:, :, None] + np.arange(4)
+        index.append(per_row.reshape(-1))
+    return np.frombuffer(bytes(consts), np.uint8), np.concatenate(index)
+
+
+def pack_columns(picked: np.ndarray, fields: tuple[str, ...]) -> bytes:
+    """The per-bone fields of ``picked`` (``(rows, 16)``), each as its msgpack key and
+    :func:`pack_rows` of its columns, concatenated in ``fields`` order: one gather from
+    a cached plan instead of a numpy round per field."""
+    rows, width = picked.shape
+    plan = _columns_plan(rows, fields) if width == 16 else None
+    if plan is None:
+        return b"".join(
+            _double.pack(name) + pack_rows(np.ascontiguousarray(picked[:, FIELDS[name]]))
+            for name in fields
+            if name in FIELDS
+        )
+    consts, index = plan
+    floats = np.ascontiguousarray(picked, dtype=_F32_BE).view(np.uint8).reshape(-1)
+    return np.concatenate((floats, consts)).take(index).tobytes()
+
+
 def _columns(
     data: np.ndarray, bones: tuple[int, ...] | None, fields: tuple[str, ...]
 ) -> list[tuple[str, np.ndarray]]:
@@ -120,7 +175,6 @@ def render(
         return Payload(encode_text(frame), text=False)
     if converted is None:
         raise ValueError(f"format {fmt} needs the converted frame")
-    columns = _columns(converted.data, bones, fields)
     euler = converted.euler
     if euler is not None and bones is not None:
         euler = euler[list(bones)]
@@ -136,7 +190,7 @@ def render(
     if fmt == "json":
         start = orjson.dumps(dict(head))
         tail: dict[str, object] = {"source": state}
-        for name, array in columns:
+        for name, array in _columns(converted.data, bones, fields):
             tail[name] = array
         if euler is not None:
             tail["euler"] = np.ascontiguousarray(euler, dtype=np.float32)
@@ -148,14 +202,16 @@ def render(
         return Payload(prefix + b"0" + suffix, text=True, prefix=prefix, suffix=suffix)
     if fmt == "msgpack":
         parts = [_double.pack(key) + _double.pack(value) for key, value in head]
-        rest = [_double.pack("source") + _double.pack(state)]
-        for name, array in columns:
-            rest.append(_double.pack(name) + pack_rows(array))
+        picked = converted.data if bones is None else converted.data[list(bones)]
+        rest = [_double.pack("source") + _double.pack(state), pack_columns(picked, fields)]
         if euler is not None:
             rest.append(_double.pack("euler") + pack_rows(euler))
         if contact is not None:
             rest.append(_double.pack("contact") + _single.pack(contact))
-        header = _double.pack_map_header(len(parts) + 1 + len(rest))
+        per_bone = sum(1 for name in fields if name in FIELDS)  # all of them in rest[1]
+        # the head's entries, dropped, source, the per-bone fields, euler and contact
+        entries = len(parts) + 2 + per_bone + (euler is not None) + (contact is not None)
+        header = _double.pack_map_header(entries)
         prefix = header + b"".join(parts) + _DROPPED_MSGPACK
         suffix = b"".join(rest)
         return Payload(prefix + _double.pack(0) + suffix, text=False, prefix=prefix, suffix=suffix)

@@ -843,22 +843,29 @@ class Hub:
         directly, in one call; the others are returned for the Python loop. A socket that
         took only part of the frame (or none, or failed) gets the rest through its
         transport, which queues it or reports the error, as its own write would."""
-        fds: list[int] = []
-        paths: list[DirectPath] = []
-        rest: list[Subscriber] = []
-        for rec in clean:
-            path = rec.direct
-            if path is not None and (path.direct or path.recheck()):
-                fds.append(path.fd)
-                paths.append(path)
-            else:
-                rest.append(rec)
+        # One pass in the common case (every subscriber direct); the second only when
+        # some are not. A path is direct (its flag set, or a recheck found it writable with
+        # an empty transport buffer) in both passes alike: nothing runs between them.
+        fds = [
+            path.fd
+            for rec in clean
+            if (path := rec.direct) is not None and (path.direct or path.recheck())
+        ]
+        if len(fds) == len(clean):
+            rest: list[Subscriber] = []
+        else:
+            rest = [rec for rec in clean if rec.direct is None or not rec.direct.direct]
         if not fds:
             return rest
-        incomplete = fanout(fds, data)
+        try:
+            incomplete = fanout(fds, data)
+        except (TypeError, ValueError, OverflowError):  # refused before writing anything
+            logger.exception("the C fan-out refused its arguments; Python writes this frame")
+            return clean
         self.direct_writes += len(fds)
         if incomplete:
             self.handoffs += len(incomplete)
+            paths = [path for rec in clean if (path := rec.direct) is not None and path.direct]
             view = memoryview(data)
             for i, taken in incomplete:
                 try:

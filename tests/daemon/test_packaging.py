@@ -64,8 +64,11 @@ def test_installs_the_package_with_pip() -> None:
     runs = [a for i, a in ins if i == "RUN"]
     assert any(re.search(r"\bpip install \.(\s|$|&)", r) for r in runs)
     copies = [a for i, a in ins if i == "COPY"]
-    # what pip install . needs: pyproject.toml, the README it names, the package
-    assert any("pyproject.toml" in c and "README.md" in c for c in copies)
+    # what pip install . needs: pyproject.toml, the README it names, setup.py (the C
+    # fan-out), the package; and a compiler while it builds, checked to have been used
+    assert any("pyproject.toml" in c and "README.md" in c and "setup.py" in c for c in copies)
+    build = next(r for r in runs if re.search(r"\bpip install \.", r))
+    assert "gcc" in build and "f.MODE == 'C'" in build
     assert any(c.split()[0] == "relay" for c in copies)
 
 
@@ -115,7 +118,7 @@ def test_dockerignore_keeps_the_context_small_but_complete() -> None:
         if line.strip() and not line.startswith("#")
     }
     assert {".git", ".venv", "tests"} <= lines
-    for needed in ("relay", "config", "pyproject.toml", "README.md"):
+    for needed in ("relay", "config", "pyproject.toml", "setup.py", "README.md"):
         assert needed not in lines
 
 

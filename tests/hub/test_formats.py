@@ -13,7 +13,8 @@ from websockets.frames import Opcode
 
 from relay import formats
 from relay.coords import Converted
-from relay.formats import pack_rows
+from relay.formats import pack_columns, pack_rows
+from relay.model import FIELDS
 from relay.protocol.binary import encode_frame
 from relay.subscription import parse_subscription
 from tests.hub.frames import make_frame
@@ -177,3 +178,68 @@ def test_pack_rows_of_float64_and_wide_rows_still_match() -> None:
     assert pack_rows(wide) == packer.pack(wide.tolist())
     doubles = rng.standard_normal((59, 3))  # rounded to float32, as msgpack does
     assert pack_rows(doubles) == packer.pack(doubles.tolist())
+
+
+@pytest.mark.parametrize(
+    "fields",
+    [
+        ("position", "velocity", "quaternion", "acceleration", "gyro"),
+        ("gyro", "position"),
+        ("quaternion",),
+        ("contact", "velocity"),
+    ],
+)
+@pytest.mark.parametrize("rows", [59, 21, 2, 1, 0])
+def test_pack_columns_equals_one_pack_rows_per_field(fields: tuple[str, ...], rows: int) -> None:
+    rng = np.random.default_rng(rows)
+    picked = rng.standard_normal((rows, 16)).astype(np.float32)
+    packer = msgpack.Packer(use_single_float=True)
+    expected = b"".join(
+        packer.pack(name) + packer.pack(picked[:, FIELDS[name]].tolist())
+        for name in fields
+        if name in FIELDS
+    )
+    assert pack_columns(picked, fields) == expected
+    # a strided view (a bone selection) and float64 input pack the same values
+    assert pack_columns(np.asfortranarray(picked), fields) == expected
+    assert pack_columns(picked.astype(np.float64), fields) == expected
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        "format=msgpack",
+        "format=msgpack&coords=unity&bones=LeftHand,Hips,Head",
+        "format=msgpack&fields=gyro,contact,position",
+        "format=msgpack&coords=bvh&euler=ZXY",
+    ],
+)
+def test_msgpack_frames_hold_exactly_the_converted_values(options: str) -> None:
+    sub = parse_subscription(options)
+    frame, raw = make_frame(7)
+    euler = np.arange(frame.n_bones * 3, dtype=np.float32).reshape(-1, 3) / 7
+    payload = formats.render(
+        sub.variant, seq=3, frame=frame, raw=raw, wire="binary", t=1765640000.123456,
+        state="live", converted=Converted(frame.data, euler if "euler" in options else None),
+    )  # fmt: skip
+    msg = msgpack.unpackb(payload.data)
+    if "euler" in options:
+        assert "bones" not in options  # (the selection would pick rows of euler too)
+        assert np.array_equal(np.asarray(msg["euler"], dtype=np.float32), euler)
+    for name in (n for n in sub.fields if n in FIELDS):
+        picked = frame.data if sub.bones is None else frame.data[list(sub.bones)]
+        assert np.array_equal(np.asarray(msg[name], dtype=np.float32), picked[:, FIELDS[name]])
+    assert list(msg)[:8] == ["type", "seq", "frame", "avatar", "name", "t", "dropped", "source"]
+    per_bone = [name for name in sub.fields if name in FIELDS]
+    assert [k for k in msg if k in FIELDS] == per_bone
+    for name in per_bone:
+        values = np.asarray(msg[name], dtype=np.float32)
+        assert values.shape[1] == FIELDS[name].stop - FIELDS[name].start
+    # byte for byte what msgpack's own packer writes for the decoded values (float32
+    # per-bone values, float64 t)
+    repacked = formats._double.pack_map_header(len(msg))
+    for key, value in msg.items():
+        single = key in FIELDS or key in ("euler", "contact")
+        packer = formats._single if single else formats._double
+        repacked += formats._double.pack(key) + packer.pack(value)
+    assert repacked == payload.data
