@@ -15,9 +15,11 @@ The live path, per frame (performance.md, "Consequences for the design"):
    overrun) and never counts the subscriber's own rate.
 3. For each *group* (variant x transport framing x gate) whose gate passed: convert once
    per contract, render once per variant, frame once per transport (all cached in the
-   ring entry), then the inner loop: ``if can_write(): write(data)`` over a plain list of
-   the group's subscribers that are up to date. The same ``bytes`` object goes to every
-   one of them.
+   ring entry; every group's bytes first, then the writes), then write the same ``bytes``
+   object to every up-to-date subscriber of the group: with the C fan-out
+   (:mod:`relay.fanout`) in one ``send_all`` call for those whose socket may be written
+   directly, and for the others the inner loop ``if can_write(): write(data)`` over a
+   plain list.
 4. A subscriber whose transport is over its bound misses the frame. It leaves the
    up-to-date list: a ``latest`` one is retried on the next frame with ``dropped`` spliced
    into the payload (cached per value, so ``dropped=0`` stays shared); a ``sequential``
