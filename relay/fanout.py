@@ -71,7 +71,8 @@ class DirectPath:
         return self.direct
 
     def handoff(self, rest: bytes | memoryview) -> None:
-        """The part of a frame the socket did not take: the transport queues it."""
+        """Bytes through the transport: the part of a frame the socket did not take, or
+        any write of the sink's own. Direct writes stop until the transport is empty."""
         self.direct = False
         self._write(rest)
 

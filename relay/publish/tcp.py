@@ -82,6 +82,10 @@ class _TcpSubscriber(asyncio.Protocol):
         self._closing: Callable[[], bool] = _always
         self.direct_path: DirectPath | None = None
         """The socket for the hub's C fan-out (None: TLS, or the module not built)."""
+        self.write_unchecked: Callable[[bytes], None] = self.write
+        """The hub's frame write, right after ``can_write()``: once connected, the
+        transport's own ``write`` (with a direct path, one that also ends direct writes
+        until the transport is empty)."""
 
     # -- the hub's sink ------------------------------------------------------------------
 
@@ -89,17 +93,6 @@ class _TcpSubscriber(asyncio.Protocol):
         """Connected, not closing, and the transport's buffer under its bound (the
         flow-control callbacks keep ``_writable``)."""
         return self._writable and not self._closing()
-
-    def write_unchecked(self, data: bytes) -> None:
-        """The hub's frame write, right after ``can_write()`` (set to the transport's
-        own ``write`` once connected)."""
-        self.write(data)
-
-    def _write_queued(self, data: bytes) -> None:
-        path = self.direct_path
-        if path is not None:
-            path.direct = False
-        self.transport.write(data)  # type: ignore[union-attr]
 
     def _not_direct(self) -> None:
         if self.direct_path is not None:
@@ -136,9 +129,8 @@ class _TcpSubscriber(asyncio.Protocol):
         self.transport = transport = cast(asyncio.Transport, transport)
         self._closing = transport.is_closing
         self.direct_path = DirectPath.of(transport, self.can_write)
-        # the hub's frame write: the transport's own (or one that also ends direct writes)
-        self.write_unchecked = (  # type: ignore[method-assign]
-            transport.write if self.direct_path is None else self._write_queued
+        self.write_unchecked = (
+            transport.write if self.direct_path is None else self.direct_path.handoff
         )
         peername = transport.get_extra_info("peername")
         self.peer = ":".join(str(p) for p in peername[:2]) if peername else "?"

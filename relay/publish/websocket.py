@@ -142,7 +142,7 @@ class WebSocketSink:
         self.direct_path = DirectPath.of(self._transport, self.can_write)
         """The socket for the hub's C fan-out (None: TLS, or the module not built)."""
         self.write_unchecked: Callable[[bytes], None] = (
-            self._transport.write if self.direct_path is None else self._write_queued
+            self._transport.write if self.direct_path is None else self.direct_path.handoff
         )
         """For frames, right after ``can_write()`` said yes (the hub's inner loop): the
         transport's own write, one Python call less per subscriber and frame (with a
@@ -157,12 +157,6 @@ class WebSocketSink:
         """May a prebuilt frame be written now (see ``ok``)? ``is_closing`` covers a
         transport that failed a send and has not told the connection yet."""
         return self.ok and not self._closing()
-
-    def _write_queued(self, data: bytes) -> None:
-        path = self.direct_path
-        if path is not None:
-            path.direct = False
-        self._transport.write(data)
 
     def write(self, data: bytes) -> None:
         """Write one whole, prebuilt frame (dropped if the connection is not open)."""
