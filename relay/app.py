@@ -673,12 +673,6 @@ def run(args: argparse.Namespace) -> int:
             return EXIT_USAGE
         raise
     configure_logging(config.logging.level, config.logging.format)
-    import os
-
-    if os.environ.get("XLOOP") == "uvloop":
-        import uvloop
-
-        return uvloop.run(daemon(settings, config))
     return asyncio.run(daemon(settings, config))
 
 
