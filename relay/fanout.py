@@ -92,9 +92,7 @@ class DirectPath:
         sock = transport.get_extra_info("socket")
         if sock is None or getattr(sock, "type", None) != socket.SOCK_STREAM:
             return None
-        write = getattr(transport, "write", None)
-        size = getattr(transport, "get_write_buffer_size", None)
-        if write is None or size is None:
+        if not (hasattr(transport, "write") and hasattr(transport, "get_write_buffer_size")):
             return None
         fd = sock.fileno()
         if fd < 0:

@@ -144,10 +144,14 @@ def pack_columns(picked: np.ndarray, fields: tuple[str, ...]) -> bytes:
     return np.concatenate((floats, consts)).take(index).tobytes()
 
 
+def _pick(data: np.ndarray, bones: tuple[int, ...] | None) -> np.ndarray:
+    return data if bones is None else data[list(bones)]
+
+
 def _columns(
     data: np.ndarray, bones: tuple[int, ...] | None, fields: tuple[str, ...]
 ) -> list[tuple[str, np.ndarray]]:
-    picked = data if bones is None else data[list(bones)]
+    picked = _pick(data, bones)
     return [
         (name, np.ascontiguousarray(picked[:, FIELDS[name]])) for name in fields if name in FIELDS
     ]
@@ -176,8 +180,8 @@ def render(
     if converted is None:
         raise ValueError(f"format {fmt} needs the converted frame")
     euler = converted.euler
-    if euler is not None and bones is not None:
-        euler = euler[list(bones)]
+    if euler is not None:
+        euler = _pick(euler, bones)
     contact = [float(c) for c in frame.contacts] if "contact" in fields else None
     head = (
         ("type", "frame"),
@@ -202,8 +206,8 @@ def render(
         return Payload(prefix + b"0" + suffix, text=True, prefix=prefix, suffix=suffix)
     if fmt == "msgpack":
         parts = [_double.pack(key) + _double.pack(value) for key, value in head]
-        picked = converted.data if bones is None else converted.data[list(bones)]
-        rest = [_double.pack("source") + _double.pack(state), pack_columns(picked, fields)]
+        per_bone_fields = pack_columns(_pick(converted.data, bones), fields)
+        rest = [_double.pack("source") + _double.pack(state), per_bone_fields]
         if euler is not None:
             rest.append(_double.pack("euler") + pack_rows(euler))
         if contact is not None:

@@ -405,7 +405,7 @@ class Hub:
         self._marks[entry.position % self.ring.max_frames] = (entry.position, marks)
         if not live:
             self._shed()
-        if live:
+        else:
             # Render every variant first, then write: the renders run back to back with
             # warm caches instead of each after thousands of sends (at 1,000 WebSocket
             # subscribers on the 12-variant mix: p99 7-31 ms against 21-48 ms, side by
@@ -548,7 +548,7 @@ class Hub:
             can_write=sink.can_write,
             catch_up_hook=getattr(sink, "request_catch_up", None),
             gone=getattr(sink, "is_gone", None),
-            direct=getattr(sink, "direct_path", None) if send_all is not None else None,
+            direct=getattr(sink, "direct_path", None),
         )
         self._next_id += 1
         self._subscribers[rec.id] = rec

@@ -21,7 +21,6 @@ import contextlib
 import logging
 import signal
 import sys
-from typing import cast
 
 from relay.coords import Export
 from relay.model import ContactPlacement
@@ -150,8 +149,8 @@ class _Client(asyncio.Protocol):
         self.missed = 0
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        # a stream transport (asyncio's or uvloop's: uvloop's do not subclass asyncio's)
-        self.transport = transport = cast(asyncio.WriteTransport, transport)
+        assert isinstance(transport, asyncio.WriteTransport)
+        self.transport = transport
         transport.set_write_buffer_limits(high=WRITE_BOUND)
         self.server.clients.add(self)
         self.server.connections += 1

@@ -131,7 +131,7 @@ def test_dead_and_invalid_descriptors_are_reported_by_errno() -> None:
         (([0], b"x", b"y"), TypeError),
     ],
 )
-def test_bad_arguments_raise_and_write_nothing(args: tuple[object, ...], error: type) -> None:
+def test_bad_arguments_raise(args: tuple[object, ...], error: type) -> None:
     with pytest.raises(error):
         send_all(*args)
 

@@ -28,7 +28,6 @@ import logging
 import socket
 import ssl as ssl_module
 from collections.abc import Callable, Mapping
-from typing import cast
 
 import orjson
 
@@ -125,8 +124,8 @@ class _TcpSubscriber(asyncio.Protocol):
     # -- asyncio.Protocol ----------------------------------------------------------------
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        # a stream transport (asyncio's or uvloop's: uvloop's do not subclass asyncio's)
-        self.transport = transport = cast(asyncio.Transport, transport)
+        assert isinstance(transport, asyncio.Transport)
+        self.transport = transport
         self._closing = transport.is_closing
         self.direct_path = DirectPath.of(transport, self.can_write)
         self.write_unchecked = (

@@ -19,7 +19,6 @@ import asyncio
 import logging
 import time
 from collections.abc import Callable
-from typing import cast
 
 from relay.coords import Export
 from relay.skeleton import SkeletonVariant
@@ -50,8 +49,8 @@ class _CalcClient(asyncio.Protocol):
         self.transport: asyncio.Transport | None = None
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        # a stream transport (asyncio's or uvloop's: uvloop's do not subclass asyncio's)
-        self.transport = transport = cast(asyncio.Transport, transport)
+        assert isinstance(transport, asyncio.Transport)
+        self.transport = transport
         self.last_activity = self.loop.time()
         try:
             self.feeder = self.new_feeder()  # a fresh decoder: a new connection starts clean

@@ -7,6 +7,7 @@ import asyncio
 import itertools
 import socket
 
+import numpy as np
 import orjson
 import pytest
 from websockets.asyncio.client import connect
@@ -112,9 +113,9 @@ async def test_partial_writes_over_tcp_leave_every_line_and_frame_whole(write_pa
     frame_msgs = [m for m in messages[1:] if m["type"] == "frame"]
     for prev, cur in itertools.pairwise(frame_msgs):
         assert cur["seq"] - prev["seq"] - 1 == cur["dropped"]
-    for m in frame_msgs:
+    for m in frame_msgs:  # the source's own values (native contract), as float32
         position = sent[(0, m["frame"])][0].data[:, 0:3]
-        assert len(m["position"]) == len(position)
+        assert np.array_equal(np.asarray(m["position"], dtype=np.float32), position)
     if write_path == "c-fanout":
         assert relay.hub.handoffs > 0
 
