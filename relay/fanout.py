@@ -11,8 +11,12 @@ queued for that socket. A :class:`DirectPath` is a sink's promise of exactly tha
 
 - ``direct`` is True only after :meth:`DirectPath.recheck` found the sink writable (open,
   under its bound, not closing) and its transport's write buffer empty;
-- the sink clears it on everything that may queue bytes or change its state (any write of
-  its own, flow control, the peer's bytes, closing), so the next frame rechecks;
+- the sink clears it (:meth:`DirectPath.stop`) on everything that may queue bytes or
+  change its state (any write of its own, flow control, the peer's bytes, closing), so
+  the next frame rechecks;
+- every change of ``direct`` counts in ``cell``, a counter the path shares with the hub's
+  group it belongs to: while the count stands still, the group's list of sockets is as
+  it was, and the hub reuses it instead of asking each path again for every frame;
 - a socket that did not take the whole frame gets the rest through the transport
   (:meth:`DirectPath.handoff`), which buffers it (or reports the socket's error) as it
   would have for its own write, and the path is not direct until that buffer is empty.
@@ -56,24 +60,36 @@ send_all, MODE = _load()
 class DirectPath:
     """A sink's socket for :func:`send_all`, and whether it may be written directly now."""
 
-    __slots__ = ("_buffered", "_can_write", "_write", "direct", "fd")
+    __slots__ = ("_buffered", "_can_write", "_write", "cell", "direct", "fd")
 
     def __init__(self, fd: int, transport: asyncio.WriteTransport, can_write: Callable[[], bool]):
         self.fd = fd
         self.direct = False
+        self.cell = [0]
+        """Changes of ``direct``, counted in the owner's cell (the hub's group sets its
+        own when the subscriber joins it)."""
         self._can_write = can_write
         self._buffered = transport.get_write_buffer_size
         self._write = transport.write
 
     def recheck(self) -> bool:
         """Writable and nothing queued in the transport: direct writes may go on."""
-        self.direct = self._can_write() and self._buffered() == 0
-        return self.direct
+        ok = self._can_write() and self._buffered() == 0
+        if ok != self.direct:
+            self.direct = ok
+            self.cell[0] += 1
+        return ok
+
+    def stop(self) -> None:
+        """No direct writes until a recheck finds the socket clear again."""
+        if self.direct:
+            self.direct = False
+            self.cell[0] += 1
 
     def handoff(self, rest: bytes | memoryview) -> None:
         """Bytes through the transport: the part of a frame the socket did not take, or
         any write of the sink's own. Direct writes stop until the transport is empty."""
-        self.direct = False
+        self.stop()
         self._write(rest)
 
     @classmethod

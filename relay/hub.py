@@ -203,9 +203,32 @@ class _Group:
         """Frames this group's gate passed but the hub did not deliver live because a
         newer frame came with them (:meth:`Hub.publish` ``live=False``): reported as
         ``dropped`` with the next frame delivered."""
+        self.epoch = [0]
+        """Changes of ``clean`` and of its subscribers' direct paths (each path counts
+        its own in this cell): ``plan`` is current while the count is what it was."""
+        self.plan: _DirectPlan | None = None
+
+    def touch(self) -> None:
+        """``clean`` changed: the next frame plans its direct writes afresh."""
+        self.epoch[0] += 1
 
     def __len__(self) -> int:
         return len(self.clean) + len(self.dirty) + len(self.behind)
+
+
+@dataclass(slots=True)
+class _DirectPlan:
+    """A group's C fan-out, as of its ``epoch``: the sockets written directly (``fds``,
+    with their subscribers ``recs``), the others (``rest``: the Python loop writes them),
+    and those of ``rest`` that have a direct path to recheck for every frame."""
+
+    epoch: int
+    fds: list[int]
+    recs: list[Subscriber]
+    paths: list[DirectPath]
+    rest: list[Subscriber]
+    waiting: list[DirectPath]
+    sequential: bool
 
 
 class _RateMeter:
@@ -630,6 +653,9 @@ class Hub:
             rec.base_frames = group.frames
             rec.base_bytes = group.bytes
             group.clean.append(rec)
+            group.touch()
+            if rec.direct is not None:
+                rec.direct.cell = group.epoch
         elif state == DIRTY:
             group.dirty.append(rec)
         else:
@@ -642,6 +668,7 @@ class Hub:
             rec.bytes_extra = rec.bytes_sent
             if rec in group.clean:
                 group.clean.remove(rec)
+                group.touch()
         elif rec.state == DIRTY:
             if rec in group.dirty:
                 group.dirty.remove(rec)
@@ -772,7 +799,12 @@ class Hub:
         sequential subscribers continue from the ring at ``entry``; the latest ones hear of
         it as ``dropped`` with the next frame."""
         group.shed += 1
+        plan = group.plan
+        if plan is not None and plan.epoch == group.epoch[0] and not plan.sequential:
+            return  # nobody to move (the common case: every subscriber takes the latest)
         sequential = [r for r in group.clean if r.subscription.policy == "sequential"]
+        if sequential:
+            group.touch()
         for rec in sequential:
             group.clean.remove(rec)
             self._off_live(rec, entry, group.frames, group.bytes, group.gate.cum - 1)
@@ -798,7 +830,7 @@ class Hub:
         missed: list[Subscriber] = []
         broken: list[Subscriber] = []
         fanout = send_all
-        rest = clean if fanout is None else self._send_direct(fanout, clean, data, broken)
+        rest = clean if fanout is None else self._send_direct(fanout, group, data, broken)
         # The inner loop: one prebuilt bytes object, a plain list, two calls each.
         for rec in rest:
             try:
@@ -818,6 +850,7 @@ class Hub:
         if group.dirty:
             sent += self._deliver_dirty(group, entry, now)
         if missed:
+            group.touch()
             if len(missed) > 8:  # many at once: one pass over the list, not one each
                 out = {id(rec) for rec in missed}
                 clean[:] = [rec for rec in clean if id(rec) not in out]
@@ -849,42 +882,64 @@ class Hub:
                     self.catch_up(rec)
 
     def _send_direct(
-        self, fanout: SendAll, clean: list[Subscriber], data: bytes, broken: list[Subscriber]
+        self, fanout: SendAll, group: _Group, data: bytes, broken: list[Subscriber]
     ) -> list[Subscriber]:
         """The C fan-out: ``data`` to every subscriber whose socket may be written
         directly, in one call; the others are returned for the Python loop. A socket that
         took only part of the frame (or none, or failed) gets the rest through its
         transport, which queues it or reports the error, as its own write would."""
-        # One pass in the common case (every subscriber direct); the second only when
-        # some are not. A path is direct (its flag set, or a recheck found it writable with
-        # an empty transport buffer) in both passes alike: nothing runs between them.
-        fds = [
-            path.fd
-            for rec in clean
-            if (path := rec.direct) is not None and (path.direct or path.recheck())
-        ]
-        if len(fds) == len(clean):
-            rest: list[Subscriber] = []
-        else:
-            rest = [rec for rec in clean if rec.direct is None or not rec.direct.direct]
-        if not fds:
-            return rest
+        plan = group.plan
+        if (
+            plan is None
+            or plan.epoch != group.epoch[0]
+            # a path that was not direct and is now (its recheck counts in the epoch)
+            or any(path.recheck() for path in plan.waiting)
+        ):
+            plan = group.plan = self._plan(group)
+        if not plan.fds:
+            return plan.rest
         try:
-            incomplete = fanout(fds, data)
+            incomplete = fanout(plan.fds, data)
         except (TypeError, ValueError, OverflowError):  # refused before writing anything
             logger.exception("the C fan-out refused its arguments; Python writes this frame")
-            return clean
-        self.direct_writes += len(fds)
+            return group.clean
+        self.direct_writes += len(plan.fds)
         if incomplete:
             self.handoffs += len(incomplete)
-            paths = [path for rec in clean if (path := rec.direct) is not None and path.direct]
             view = memoryview(data)
             for i, taken in incomplete:
                 try:
-                    paths[i].handoff(view[taken:] if taken > 0 else data)
+                    plan.paths[i].handoff(view[taken:] if taken > 0 else data)
                 except Exception:
-                    broken.extend(rec for rec in clean if rec.direct is paths[i])
-        return rest
+                    broken.append(plan.recs[i])
+        return plan.rest
+
+    @staticmethod
+    def _plan(group: _Group) -> _DirectPlan:
+        """Which of ``group.clean`` the next frames write directly: those whose path is
+        direct, or becomes so on a recheck (writable, nothing queued in the transport)."""
+        recs: list[Subscriber] = []
+        paths: list[DirectPath] = []
+        rest: list[Subscriber] = []
+        waiting: list[DirectPath] = []
+        for rec in group.clean:
+            path = rec.direct
+            if path is not None and (path.direct or path.recheck()):
+                recs.append(rec)
+                paths.append(path)
+            else:
+                rest.append(rec)
+                if path is not None:
+                    waiting.append(path)
+        return _DirectPlan(
+            epoch=group.epoch[0],  # after the rechecks above, which count in it
+            fds=[path.fd for path in paths],
+            recs=recs,
+            paths=paths,
+            rest=rest,
+            waiting=waiting,
+            sequential=any(rec.subscription.policy == "sequential" for rec in group.clean),
+        )
 
     def _deliver_dirty(self, group: _Group, entry: Entry, now: float) -> int:
         """Skipping subscribers: the frame with their ``dropped`` if they can take it."""

@@ -95,7 +95,7 @@ class _TcpSubscriber(asyncio.Protocol):
 
     def _not_direct(self) -> None:
         if self.direct_path is not None:
-            self.direct_path.direct = False  # rechecked before the next direct write
+            self.direct_path.stop()  # rechecked before the next direct write
 
     def write(self, data: bytes) -> None:
         self._not_direct()

@@ -80,7 +80,7 @@ class _RelayConnection(ServerConnection):
                 and not self.transport.is_closing()
             )
             if sink.direct_path is not None:
-                sink.direct_path.direct = False  # rechecked before the next direct write
+                sink.direct_path.stop()  # rechecked before the next direct write
 
     def send_data(self) -> None:
         super().send_data()
@@ -161,7 +161,7 @@ class WebSocketSink:
     def write(self, data: bytes) -> None:
         """Write one whole, prebuilt frame (dropped if the connection is not open)."""
         if self.direct_path is not None:
-            self.direct_path.direct = False
+            self.direct_path.stop()
         if (
             self._protocol.state is OPEN
             and self._conn.send_in_progress is None
