@@ -137,6 +137,25 @@ def print_points(points: Sequence[Point]) -> None:
         )
 
 
+def print_repeats(points: Sequence[Point]) -> None:
+    """The points measured several times: each run's p99 and delivered fraction (the
+    table above shows the median run)."""
+    rows = [p for p in points if p.result.get("runs")]
+    if not rows:
+        return
+    print("\n## Repeated points (the table above shows the run with the median p99)\n")
+    print("| scenario | target | N | p99 ms of each run | delivered of each run | us/msg |")
+    print("|---|---|---|---|---|---|")
+    for p in rows:
+        runs = p.result["runs"]
+        p99s = " / ".join(fmt(r.get("p99_ms")) for r in runs)
+        dlv = " / ".join(
+            "-" if r.get("delivered") is None else f"{100 * r['delivered']:.2f}%" for r in runs
+        )
+        cpu = " / ".join(fmt(r.get("target_us_per_msg")) for r in runs)
+        print(f"| {p.scenario} | {p.target} | {p.n} | {p99s} | {dlv} | {cpu} |")
+
+
 def by(points: Sequence[Point], scenario: str, target: str) -> list[Point]:
     return [p for p in points if p.scenario == scenario and p.target == target and not p.stuck]
 
@@ -333,6 +352,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--window", type=float, help="measurement window, s")
     ap.add_argument("--warmup", type=float, help="warm-up, s")
     ap.add_argument(
+        "--repeats",
+        type=int,
+        help=f"runs of each variant-mix point from N={fanout.REPEAT_FROM} on, the targets "
+        "taking turns; the point is the median run (default 3, 1 with --quick)",
+    )
+    ap.add_argument(
         "--loadgen",
         choices=("c", "py", "auto"),
         help=f"load generator: c (benchmarks/loadgen.c), py (benchmarks/loadgen.py) or auto "
@@ -385,6 +410,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     window = args.window or (2.0 if quick else 6.0)
     warmup = args.warmup or (1.0 if quick else 2.0)
     must = 0 if quick else 1000
+    repeats = args.repeats or (1 if quick else 3)
+    if repeats < 1:
+        ap.error("--repeats must be at least 1")
 
     fanout.prepare(clean_logs=True)
     targets: dict[str, Target] = {}
@@ -477,6 +505,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             points += fanout.escalate_together(
                 runs, feeder, scenario, transport=transport, variants=variants,
                 warmup=warmup, window=window,
+                # the issue's targets are on the WebSocket mix: its points near capacity
+                # are each the median of several runs
+                repeats=repeats if scenario == "ws-mix12" else 1,
             )  # fmt: skip
 
         if enabled("slow-subscriber") and "relay" in targets:
@@ -537,6 +568,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"| {row['work']} | {row['us']} |")
     if points:
         print_points(points)
+        print_repeats(points)
         print_summary(summary)
     other = [n for n in notes if not n.startswith("benchmarks/")]
     if other:

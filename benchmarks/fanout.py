@@ -60,6 +60,8 @@ TCP_MIX = tuple(f"format={f}&coords={c}" for f in ("json", "binary") for c in CO
 framing for the load generator."""
 TCP_IDENTICAL = ("format=binary",)
 NS = (10, 100, 500, 750, 1000, 1500, 2000)
+REPEAT_FROM = 500
+"""From this N on, a full run measures the variant mix several times (``--repeats``)."""
 NAIVE_NS = (1, 2, 5, 10, 20, 50, 100)
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 LOADGEN_ENV = "RELAY_BENCH_LOADGEN"
@@ -542,26 +544,67 @@ def escalate_together(
     variants: tuple[str, ...],
     warmup: float,
     window: float,
+    repeats: int = 1,
+    repeat_from: int = REPEAT_FROM,
 ) -> list[Point]:
     """Like :func:`escalate` for several targets ``(target, ns, must_reach)``, interleaved:
     at each N every target still escalating is measured one after the other, so that
-    the figures compared side by side are taken minutes apart at most."""
+    the figures compared side by side are taken minutes apart at most.
+
+    ``repeats``: from ``repeat_from`` subscribers on, each target is measured that many
+    times at each N, the targets taking turns (A B A B ...), and the point is the run
+    with the median p99 (:func:`median_run`); near capacity one window on a shared
+    machine decides nothing by itself."""
     points: list[Point] = []
     fails = {t.name: 0 for t, _, _ in runs}
     done: set[str] = set()
     for n in sorted({n for _, ns, _ in runs for n in ns}):
-        for target, ns, must_reach in runs:
-            if target.name in done or n not in ns:
+        now = [t for t, ns, _ in runs if t.name not in done and n in ns]
+        times = repeats if n >= repeat_from else 1
+        tries: dict[str, list[Point]] = {t.name: [] for t in now}
+        for k in range(times):
+            for target in now:
+                p = Point(scenario, target.name, transport, variants, n)
+                turn = f" ({k + 1}/{times})" if times > 1 else ""
+                log(f"  {scenario:<14} {target.name:<13} {transport:<3} N={n:<5}{turn} ...")
+                measure(target, feeder, p, warmup=warmup, window=window)
+                log(f"    -> {short(p)}")
+                tries[target.name].append(p)
+        for target, _, must_reach in runs:
+            if target.name not in tries:
                 continue
-            p = Point(scenario, target.name, transport, variants, n)
-            log(f"  {scenario:<14} {target.name:<13} {transport:<3} N={n:<5} ...")
-            measure(target, feeder, p, warmup=warmup, window=window)
-            log(f"    -> {short(p)}")
+            p = median_run(tries[target.name])
             points.append(p)
             fails[target.name] = 0 if p.ok else fails[target.name] + 1
             if n >= must_reach and (p.clearly_past or fails[target.name] >= 2):
                 done.add(target.name)
     return points
+
+
+def median_run(tries: Sequence[Point]) -> Point:
+    """The run with the median p99 of repeated runs of one point (the lower middle one
+    of an even count; a run without a p99, e.g. one that failed, counts as the worst),
+    with every run's p99, delivered fraction and CPU per message kept in ``runs``."""
+    if len(tries) == 1:
+        return tries[0]
+
+    def p99(p: Point) -> float:
+        v = p.result.get("p99_ms")
+        return float("inf") if v is None or "error" in p.result else float(v)
+
+    ranked = sorted(tries, key=p99)
+    pick = ranked[(len(ranked) - 1) // 2]
+    pick.result["runs"] = [
+        {
+            "p99_ms": p.result.get("p99_ms"),
+            "delivered": p.result.get("delivered"),
+            "target_us_per_msg": p.result.get("target_us_per_msg"),
+            "ok": p.ok,
+            **({"error": p.result["error"]} if "error" in p.result else {}),
+        }
+        for p in tries
+    ]
+    return pick
 
 
 def short(p: Point) -> str:

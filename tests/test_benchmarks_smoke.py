@@ -420,3 +420,52 @@ def test_frames_nobody_got_count_as_missed(which: str, gappy_server: int) -> Non
     # one seq in five was never sent: 80% delivered, not 100%
     assert r["delivered"] == pytest.approx(0.8, abs=0.02), r
     assert r["dropped_in_band"] == pytest.approx(r["messages"] / 4, rel=0.05), r
+
+
+def _point(p99: float | None, delivered: float = 1.0, error: str | None = None) -> fanout.Point:
+    p = fanout.Point("ws-mix12", "relay", "ws", MIX, 1000)
+    p.result = {"p99_ms": p99, "delivered": delivered, "connected": 1000}
+    if error is not None:
+        p.result = {"error": error}
+    return p
+
+
+def test_median_run_picks_the_middle_p99_and_keeps_every_run() -> None:
+    runs = [_point(5.0), _point(40.0, 0.97), _point(9.5)]
+    pick = fanout.median_run(runs)
+    assert pick is runs[2]
+    assert [r["p99_ms"] for r in pick.result["runs"]] == [5.0, 40.0, 9.5]  # in run order
+    assert [r["ok"] for r in pick.result["runs"]] == [True, False, False]
+    assert not pick.ok  # 9.5 ms is past one frame interval
+    # a failed run counts as the worst; of an even count the lower middle one is taken
+    failed = _point(None, error="relay did not start")
+    pick = fanout.median_run([failed, _point(7.0), _point(3.0), _point(30.0)])
+    assert pick.result["p99_ms"] == 7.0 and pick.ok
+    assert pick.result["runs"][0] == {
+        "p99_ms": None, "delivered": None, "target_us_per_msg": None, "ok": False,
+        "error": "relay did not start",
+    }  # fmt: skip
+    single = _point(4.0)
+    assert fanout.median_run([single]) is single and "runs" not in single.result
+
+
+def test_escalate_together_repeats_in_turns(
+    feeder: fanout.Feeder, capfd: pytest.CaptureFixture[str]
+) -> None:
+    a = fanout.Target("wirelimit-py", fanout.wirelimit_py_command)
+    b = fanout.Target("naive", fanout.naive_command, transports=("ws",))
+    points = fanout.escalate_together(
+        [(a, (1, 2), 0), (b, (2,), 0)], feeder, "smoke", transport="ws",
+        variants=("format=json&coords=native",), warmup=0.3, window=0.7,
+        repeats=2, repeat_from=2,
+    )  # fmt: skip
+    assert [(p.target, p.n) for p in points] == [("wirelimit-py", 1), ("wirelimit-py", 2),
+                                                 ("naive", 2)]  # fmt: skip
+    assert "runs" not in points[0].result  # below repeat_from: one run
+    for p in points[1:]:
+        runs = p.result["runs"]
+        assert len(runs) == 2 and p.result["p99_ms"] in [r["p99_ms"] for r in runs]
+        check_figures(p)
+    log = capfd.readouterr().err
+    turns = [line.split()[1] for line in log.splitlines() if "N=2" in line and "/2)" in line]
+    assert turns == ["wirelimit-py", "naive", "wirelimit-py", "naive"]
