@@ -15,7 +15,7 @@ from websockets.asyncio.client import connect
 import relay.hub as relay_hub
 from relay.fanout import MODE as FANOUT_MODE
 from relay.protocol.binary import BinaryDecoder, FrameReceived
-from tests.publish.helpers import http_get, running_relay
+from tests.publish.helpers import http_get, running_relay, until
 
 
 def _slow_socket(rcvbuf: int = 4096) -> socket.socket:
@@ -142,3 +142,50 @@ async def test_a_refused_c_call_falls_back_to_python_writes(
     assert indices == list(range(indices[0], indices[0] + 20))  # nothing lost or doubled
     assert relay.hub.direct_writes == direct_before
     assert "the C fan-out refused its arguments" in caplog.text
+
+
+async def test_a_departed_subscribers_descriptor_gets_nothing_once_reused(write_path: str) -> None:
+    """A subscriber leaves and the next connection gets its socket's descriptor number,
+    in another group (JSON instead of binary). The departed one's group, kept alive by
+    another subscriber, must not write its frames to that number any more: the new
+    subscriber sees only its own messages, and the one that stayed misses nothing."""
+    async with (
+        running_relay(ring_frames=512) as relay,
+        connect(relay.url("format=binary"), compression=None) as stayer,
+    ):
+        assert orjson.loads(await stayer.recv())["type"] == "hello"
+        stayed: list[bytes | str] = []
+
+        async def read_stayer() -> None:
+            async for message in stayer:
+                stayed.append(message)
+
+        reading = asyncio.create_task(read_stayer())
+        fds: list[tuple[int, int]] = []
+        for _ in range(3):
+            async with connect(relay.url("format=binary"), compression=None) as a:
+                assert orjson.loads(await a.recv())["type"] == "hello"
+                for _ in range(5):
+                    assert isinstance(await a.recv(), bytes)
+                rec_a = max(relay.hub.subscribers(), key=lambda r: r.id)
+            await until(lambda: len(relay.hub.subscribers()) == 1, 5)  # let go of it
+            async with connect(relay.url("format=json&fields=position")) as b:
+                assert orjson.loads(await b.recv())["type"] == "hello"
+                rec_b = max(relay.hub.subscribers(), key=lambda r: r.id)
+                if rec_a.direct is not None and rec_b.direct is not None:
+                    fds.append((rec_a.direct.fd, rec_b.direct.fd))
+                for _ in range(30):  # a quarter second of frames
+                    message = await b.recv()
+                    assert isinstance(message, str), "a binary frame reached a JSON subscriber"
+                    assert orjson.loads(message)["type"] == "frame"
+        reading.cancel()
+    sent = relay.source.sent
+    indices = []
+    for data in stayed:  # whole binary frames, the source's own, in order, never twice
+        assert isinstance(data, bytes)
+        indices.append(int.from_bytes(data[46:50], "little"))
+        assert data == sent[(0, indices[-1])][1]
+    assert indices == sorted(set(indices)) and len(indices) > 60
+    if write_path == "c-fanout":
+        # the case this test is about happened: a descriptor number came back
+        assert any(fa == fb for fa, fb in fds), fds
