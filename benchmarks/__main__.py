@@ -153,7 +153,8 @@ def print_repeats(points: Sequence[Point]) -> None:
             "-" if r.get("delivered") is None else f"{100 * r['delivered']:.2f}%" for r in runs
         )
         cpu = " / ".join(fmt(r.get("target_us_per_msg")) for r in runs)
-        print(f"| {p.scenario} | {p.target} | {p.n} | {p99s} | {dlv} | {cpu} |")
+        n = f"{p.n}" + (f"+{p.stuck} stuck" if p.stuck else "")
+        print(f"| {p.scenario} | {p.target} | {n} | {p99s} | {dlv} | {cpu} |")
 
 
 def by(points: Sequence[Point], scenario: str, target: str) -> list[Point]:
@@ -277,17 +278,32 @@ def summarize(points: Sequence[Point], extra: dict[str, Any]) -> dict[str, Any]:
     if "soak" in extra:
         s = extra["soak"]
         add("soak: no memory growth over the run", s.get("verdict", "-"), s.get("ok"))
+    soaks = {
+        p.target: p.result for p in points if p.scenario == "soak" and "error" not in p.result
+    }
+    if "relay" in soaks:
+
+        def described(r: dict[str, Any]) -> str:
+            d = r.get("delivered")
+            return f"{'-' if d is None else f'{100 * d:.2f}%'}, p99 {r.get('p99_ms')} ms"
+
+        add(
+            "soak (information): delivered and p99 over the whole run",
+            "; ".join(f"{t} {described(r)}" for t, r in soaks.items()),
+            None,
+        )
     return summary
 
 
 def print_summary(summary: dict[str, Any]) -> None:
-    print("\n## Capacity (largest N with p99 <= 8.3 ms and >= 99.9% delivered)\n")
     cap = summary["capacity"]
-    names = sorted({t for c in cap.values() for t in c})
-    print("| scenario | " + " | ".join(names) + " |")
-    print("|---|" + "---|" * len(names))
-    for sc, c in cap.items():
-        print(f"| {sc} | " + " | ".join(str(c.get(t, "-")) for t in names) + " |")
+    if cap:
+        print("\n## Capacity (largest N with p99 <= 8.3 ms and >= 99.9% delivered)\n")
+        names = sorted({t for c in cap.values() for t in c})
+        print("| scenario | " + " | ".join(names) + " |")
+        print("|---|" + "---|" * len(names))
+        for sc, c in cap.items():
+            print(f"| {sc} | " + " | ".join(str(c.get(t, "-")) for t in names) + " |")
     print("\n## Targets\n")
     print("| target | measured | met |")
     print("|---|---|---|")
@@ -513,29 +529,38 @@ def main(argv: Sequence[str] | None = None) -> int:
         if enabled("slow-subscriber") and "relay" in targets:
             n = 10 if quick else 500
             print("slow-subscriber", file=sys.stderr, flush=True)
-            for stuck in (0, 1):
-                p = Point("slow-subscriber", "relay", "ws", mix, n, stuck=stuck)
-                fanout.measure(targets["relay"], feeder, p, warmup=warmup, window=window)
-                fanout.log(f"    stuck={stuck} -> {fanout.short(p)}")
-                points.append(p)
+            # without and with the stuck one, taking turns; each the median of the repeats
+            tries: dict[int, list[Point]] = {0: [], 1: []}
+            for k in range(repeats):
+                for stuck in (0, 1):
+                    p = Point("slow-subscriber", "relay", "ws", mix, n, stuck=stuck)
+                    fanout.measure(targets["relay"], feeder, p, warmup=warmup, window=window)
+                    fanout.log(f"    stuck={stuck} ({k + 1}/{repeats}) -> {fanout.short(p)}")
+                    tries[stuck].append(p)
+            points += [fanout.median_run(tries[0]), fanout.median_run(tries[1])]
 
         if args.soak and (enabled("soak") or not only) and "relay" in targets:
             n = 10 if quick else 1000
             dur = 10.0 if quick else 60.0
             print(f"soak: {n} subscribers, {dur:.0f} s", file=sys.stderr, flush=True)
-            p = Point("soak", "relay", "ws", mix, n)
-            fanout.measure(
-                targets["relay"],
-                feeder,
-                p,
-                warmup=warmup,
-                window=dur,
-                rss_every=2.0 if quick else 5.0,
-            )
-            fanout.log(f"    -> {fanout.short(p)}")
-            points.append(p)
-            extra["soak"] = soak_verdict(p)
-            out["soak"] = extra["soak"]
+            # the C limit too, right after: what a minute at this N costs the machine itself
+            for name in ("relay", "wirelimit-c"):
+                if name not in targets:
+                    continue
+                p = Point("soak", name, "ws", mix, n)
+                fanout.measure(
+                    targets[name],
+                    feeder,
+                    p,
+                    warmup=warmup,
+                    window=dur,
+                    rss_every=2.0 if quick else 5.0,
+                )
+                fanout.log(f"    {name} -> {fanout.short(p)}")
+                points.append(p)
+                if name == "relay":
+                    extra["soak"] = soak_verdict(p)
+                    out["soak"] = extra["soak"]
     finally:
         fanout.stop(feeder.proc)
 

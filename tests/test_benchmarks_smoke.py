@@ -469,3 +469,32 @@ def test_escalate_together_repeats_in_turns(
     log = capfd.readouterr().err
     turns = [line.split()[1] for line in log.splitlines() if "N=2" in line and "/2)" in line]
     assert turns == ["wirelimit-py", "naive", "wirelimit-py", "naive"]
+
+
+def test_summary_reports_both_soaks_and_the_repeated_slow_subscriber(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from benchmarks.__main__ import print_repeats
+
+    relay_soak = fanout.Point("soak", "relay", "ws", MIX, 1000)
+    relay_soak.result = {"p99_ms": 57.8, "delivered": 0.8538}
+    limit_soak = fanout.Point("soak", "wirelimit-c", "ws", MIX, 1000)
+    limit_soak.result = {"p99_ms": 9.1, "delivered": 1.0}
+    base = fanout.median_run([_point(4.5), _point(5.0), _point(4.0)])
+    slow_runs = [_point(6.2), _point(5.2), _point(4.9)]
+    for p in (*slow_runs, base):
+        p.scenario, p.n = "slow-subscriber", 500
+    for p in slow_runs:
+        p.stuck = 1
+    slow = fanout.median_run(slow_runs)
+    summary = summarize([base, slow, relay_soak, limit_soak], {})
+    rows = {t["target"]: t for t in summary["targets"]}
+    moved = rows["one never-reading subscriber beside 500: p99 moves < 1 ms"]
+    assert moved["measured"] == "4.5 -> 5.2 ms (+0.70)" and moved["met"] is True
+    soak = rows["soak (information): delivered and p99 over the whole run"]
+    assert soak["measured"] == "relay 85.38%, p99 57.8 ms; wirelimit-c 100.00%, p99 9.1 ms"
+    assert soak["met"] is None
+    print_repeats([base, slow])
+    out = capsys.readouterr().out
+    assert "| slow-subscriber | relay | 500 | 4.50 / 5.00 / 4.00 |" in out
+    assert "| slow-subscriber | relay | 500+1 stuck | 6.20 / 5.20 / 4.90 |" in out
