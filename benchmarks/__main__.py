@@ -168,6 +168,17 @@ def at(points: Sequence[Point], scenario: str, target: str, n: int) -> Point | N
     return None
 
 
+def kept_up(p: Point) -> bool:
+    """A point whose CPU per message compares: it read its input at the source's rate and
+    delivered nearly all of it."""
+    r = p.result
+    return (
+        bool(r.get("target_us_per_msg"))
+        and (r.get("source_hz") or 0) >= 115
+        and (r.get("delivered") or 0) >= 0.99
+    )
+
+
 def slope(a: Point, b: Point) -> float | None:
     """Microseconds of target CPU per extra message between two points."""
     ca, cb = a.result.get("target_cpu_s"), b.result.get("target_cpu_s")
@@ -216,18 +227,16 @@ def summarize(points: Sequence[Point], extra: dict[str, Any]) -> dict[str, Any]:
                 f"relay {cap['relay']} vs naive {cap['naive']}",
                 cap["relay"] >= 10 * cap["naive"] if cap["naive"] else cap["relay"] > 0,
             )
-        # CPU per message, quoted at the largest N both measured while the relay kept up
-        # with its input (>= 115 frames/s), and as the slope between the two largest such
-        # N (the marginal cost of one more subscriber's message, without the per-frame
-        # work of decoding and rendering).
+        # CPU per message, quoted at the largest N both measured while each kept up with
+        # its input (>= 115 frames/s read, >= 99% delivered: past that a relay that skips
+        # frames sends fewer messages for the same work), and as the slope between the
+        # two largest such N (the marginal cost of one more subscriber's message, without
+        # the per-frame work of decoding and rendering).
         if limit_name:
             common = [
                 (p.n, p, q)
                 for p in by(points, sc, "relay")
-                if (q := at(points, sc, limit_name, p.n)) is not None
-                and p.result.get("target_us_per_msg")
-                and q.result.get("target_us_per_msg")
-                and (p.result.get("source_hz") or 0) >= 115
+                if (q := at(points, sc, limit_name, p.n)) is not None and kept_up(p) and kept_up(q)
             ]
             if common:
                 n, p, q = max(common, key=lambda c: c[0])

@@ -498,3 +498,21 @@ def test_summary_reports_both_soaks_and_the_repeated_slow_subscriber(
     out = capsys.readouterr().out
     assert "| slow-subscriber | relay | 500 | 4.50 / 5.00 / 4.00 |" in out
     assert "| slow-subscriber | relay | 500+1 stuck | 6.20 / 5.20 / 4.90 |" in out
+
+
+def test_cpu_per_message_is_quoted_where_both_kept_up() -> None:
+    def point(target: str, n: int, us: float, delivered: float) -> fanout.Point:
+        p = fanout.Point("ws-mix12", target, "ws", MIX, n)
+        p.result = {"p99_ms": 5.0, "delivered": delivered, "connected": n, "source_hz": 120.0,
+                    "target_us_per_msg": us}  # fmt: skip
+        return p
+
+    points = [
+        point("relay", 1000, 7.0, 1.0), point("wirelimit-c", 1000, 6.0, 1.0),
+        # past capacity the relay skips frames: fewer messages for the same work
+        point("relay", 1500, 6.4, 0.89), point("wirelimit-c", 1500, 6.4, 1.0),
+    ]  # fmt: skip
+    rows = [t for t in summarize(points, {})["targets"] if "CPU per message <=" in t["target"]]
+    assert [(t["target"], t["measured"]) for t in rows] == [
+        ("ws-mix12: relay CPU per message <= 1.5x the limit's (N=1000)", "7.0 vs 6.0 us = 1.17x")
+    ]
