@@ -389,6 +389,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"(C when it compiles); default ${fanout.LOADGEN_ENV}, else auto",
     )
     args = ap.parse_args(argv)
+    if args.repeats is not None and args.repeats < 1:
+        ap.error(f"--repeats must be at least 1, not {args.repeats}")
     try:
         fanout.select_loadgen(args.loadgen)
     except (ValueError, RuntimeError) as exc:
@@ -435,9 +437,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     window = args.window or (2.0 if quick else 6.0)
     warmup = args.warmup or (1.0 if quick else 2.0)
     must = 0 if quick else 1000
-    repeats = args.repeats or (1 if quick else 3)
-    if repeats < 1:
-        ap.error("--repeats must be at least 1")
+    repeats = args.repeats if args.repeats is not None else (1 if quick else 3)
 
     fanout.prepare(clean_logs=True)
     targets: dict[str, Target] = {}

@@ -516,3 +516,13 @@ def test_cpu_per_message_is_quoted_where_both_kept_up() -> None:
     assert [(t["target"], t["measured"]) for t in rows] == [
         ("ws-mix12: relay CPU per message <= 1.5x the limit's (N=1000)", "7.0 vs 6.0 us = 1.17x")
     ]
+
+
+@pytest.mark.parametrize("value", ["0", "-2", "three"])
+def test_command_line_refuses_bad_repeats(value: str) -> None:
+    res = subprocess.run(
+        [sys.executable, "-m", "benchmarks", "--quick", "--repeats", value],
+        cwd=ROOT, capture_output=True, text=True, timeout=60, check=False,
+    )  # fmt: skip
+    assert res.returncode == 2
+    assert "--repeats" in res.stderr and res.stdout == ""
