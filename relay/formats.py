@@ -135,9 +135,7 @@ def pack_columns(picked: np.ndarray, fields: tuple[str, ...]) -> bytes:
     plan = _columns_plan(rows, fields) if width == 16 else None
     if plan is None:
         return b"".join(
-            _double.pack(name) + pack_rows(np.ascontiguousarray(picked[:, FIELDS[name]]))
-            for name in fields
-            if name in FIELDS
+            _double.pack(name) + pack_rows(array) for name, array in _columns(picked, None, fields)
         )
     consts, index = plan
     floats = np.ascontiguousarray(picked, dtype=_F32_BE).view(np.uint8).reshape(-1)

@@ -842,7 +842,7 @@ class Hub:
                 broken.append(rec)
         sent = len(clean) - len(missed) - len(broken)
         if shed:  # what the frame's dropped told those that got it
-            failed = {id(rec) for rec in missed} | {id(rec) for rec in broken}
+            failed = {id(rec) for rec in (*missed, *broken)}
             for rec in clean:
                 if id(rec) not in failed:
                     self._report_dropped(rec, shed)
@@ -922,7 +922,9 @@ class Hub:
         paths: list[DirectPath] = []
         rest: list[Subscriber] = []
         waiting: list[DirectPath] = []
+        sequential = False
         for rec in group.clean:
+            sequential = sequential or rec.subscription.policy == "sequential"
             path = rec.direct
             if path is not None and (path.direct or path.recheck()):
                 recs.append(rec)
@@ -938,7 +940,7 @@ class Hub:
             paths=paths,
             rest=rest,
             waiting=waiting,
-            sequential=any(rec.subscription.policy == "sequential" for rec in group.clean),
+            sequential=sequential,
         )
 
     def _deliver_dirty(self, group: _Group, entry: Entry, now: float) -> int:

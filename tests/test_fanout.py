@@ -15,8 +15,12 @@ import pytest
 
 import relay.fanout
 
-_fanout = pytest.importorskip("relay._fanout", reason="relay._fanout is not built here")
-send_all: Callable[..., list[tuple[int, int]]] = _fanout.send_all
+try:
+    from relay._fanout import send_all as _built
+except ImportError:  # no compiler at install: every test but the CI check is skipped
+    _built = None
+send_all: Callable[..., list[tuple[int, int]]] = _built  # type: ignore[assignment]
+needs_module = pytest.mark.skipif(_built is None, reason="relay._fanout is not built here")
 
 
 @pytest.fixture
@@ -42,6 +46,7 @@ def _recv_exactly(sock: socket.socket, n: int) -> bytes:
     return bytes(out)
 
 
+@needs_module
 def test_every_socket_gets_the_same_bytes(
     pairs: list[tuple[socket.socket, socket.socket]],
 ) -> None:
@@ -58,6 +63,7 @@ def test_every_socket_gets_the_same_bytes(
     assert send_all([pairs[0][0].fileno()], b"") == []
 
 
+@needs_module
 def test_a_full_socket_reports_what_it_took_and_the_others_get_everything() -> None:
     full_a, full_b = socket.socketpair()
     ok_a, ok_b = socket.socketpair()
@@ -91,6 +97,7 @@ def test_a_full_socket_reports_what_it_took_and_the_others_get_everything() -> N
             s.close()
 
 
+@needs_module
 def test_dead_and_invalid_descriptors_are_reported_by_errno() -> None:
     a, b = socket.socketpair()
     good_a, good_b = socket.socketpair()
@@ -115,6 +122,7 @@ def test_dead_and_invalid_descriptors_are_reported_by_errno() -> None:
         os.close(w)
 
 
+@needs_module
 @pytest.mark.parametrize(
     ("args", "error"),
     [
@@ -136,6 +144,7 @@ def test_bad_arguments_raise(args: tuple[object, ...], error: type) -> None:
         send_all(*args)
 
 
+@needs_module
 def test_the_environment_switch_turns_it_off() -> None:
     code = "import relay.fanout as f; print(f.MODE, f.send_all is None)"
     env = {**os.environ, relay.fanout.ENV_SWITCH: "0"}
