@@ -114,9 +114,10 @@ def print_points(points: Sequence[Point]) -> None:
     print("\n## Fan-out at 120 Hz, 59-bone frames\n")
     print(
         "| scenario | target | N | p50 ms | p99 ms | p99.9 ms | delivered | dropped in-band "
-        "| target CPU % | us/msg | VmHWM MB | loadgen CPU % | bytes/msg | frames/s | ok |"
+        "| target CPU % | us/msg | of it kernel | VmHWM MB | loadgen CPU % | bytes/msg "
+        "| frames/s | ok |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---" * 16 + "|")
     for p in points:
         r = p.result
         if "error" in r:
@@ -131,7 +132,8 @@ def print_points(points: Sequence[Point]) -> None:
             f"{fmt(r.get('p99_ms'))} | {fmt(r.get('p999_ms'))} | "
             f"{fmt(100 * delivered if delivered is not None else None, 2)}% | "
             f"{r.get('dropped_in_band')} | {fmt(r.get('target_cpu_pct'), 1)} | "
-            f"{fmt(r.get('target_us_per_msg'))} | {fmt(r.get('vmhwm_mb'), 1)} | "
+            f"{fmt(r.get('target_us_per_msg'))} | {fmt(r.get('target_sys_us_per_msg'))} | "
+            f"{fmt(r.get('vmhwm_mb'), 1)} | "
             f"{fmt(r.get('loadgen_cpu_pct'), 1)} | {mean_b} | {fmt(r.get('source_hz'), 1)} | "
             f"{'yes' if p.ok else 'no'} |"
         )

@@ -76,11 +76,16 @@ def free_port() -> int:
         return port
 
 
-def cpu_seconds(pid: int) -> float:
-    """utime + stime of ``pid`` in seconds (``/proc/PID/stat`` fields 14 and 15)."""
+def cpu_times(pid: int) -> tuple[float, float]:
+    """utime and stime of ``pid`` in seconds (``/proc/PID/stat`` fields 14 and 15)."""
     text = Path(f"/proc/{pid}/stat").read_text()
     fields = text[text.rindex(")") + 2 :].split()
-    return (int(fields[11]) + int(fields[12])) / CLK_TCK
+    return int(fields[11]) / CLK_TCK, int(fields[12]) / CLK_TCK
+
+
+def cpu_seconds(pid: int) -> float:
+    """utime + stime of ``pid`` in seconds."""
+    return sum(cpu_times(pid))
 
 
 def status_kb(pid: int, key: str) -> int | None:
@@ -400,6 +405,10 @@ def measure(
     if cpu is not None:
         result["target_cpu_pct"] = round(100 * cpu / window, 1)
         result["target_us_per_msg"] = round(1e6 * cpu / msgs, 2) if msgs else None
+        sys_s = result.get("target_sys_s")
+        if sys_s is not None and msgs:
+            # the kernel's share: on loopback, the send and the receiving side's TCP work
+            result["target_sys_us_per_msg"] = round(1e6 * sys_s / msgs, 2)
         lg = result.get("loadgen_cpu_s") or 0.0
         result["loadgen_cpu_pct"] = round(100 * lg / window, 1)
         result["loadgen_us_per_msg"] = round(1e6 * lg / msgs, 2) if msgs else None
@@ -411,8 +420,9 @@ def run_loadgen(
     cmd: Sequence[str], target_pid: int, timeout: float, rss_every: float
 ) -> dict[str, Any]:
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True)
-    lines: queue.Queue[tuple[str, float | None]] = queue.Queue()
-    marks: dict[str, float] = {}
+    lines: queue.Queue[tuple[str, tuple[float, float] | None]] = queue.Queue()
+    marks: dict[str, tuple[float, float]] = {}
+    t0 = 0.0
 
     def reader() -> None:
         assert proc.stdout is not None
@@ -420,7 +430,7 @@ def run_loadgen(
             cpu = None
             if line.startswith(("window-start", "window-end")):
                 try:
-                    cpu = cpu_seconds(target_pid)
+                    cpu = cpu_times(target_pid)
                 except OSError:
                     cpu = None
             lines.put((line.rstrip("\n"), cpu))
@@ -446,18 +456,19 @@ def run_loadgen(
             if in_window and rss_every and now >= next_rss:
                 kb = status_kb(target_pid, "VmRSS")
                 if kb is not None:
-                    rss.append((round(now - marks["t0"], 1), kb))
+                    rss.append((round(now - t0, 1), kb))
                 next_rss = now + rss_every
             if line == "\0":
                 continue
             if line == "":
                 break
+            unknown = (float("nan"), float("nan"))
             if line.startswith("window-start"):
-                marks["cpu0"] = cpu if cpu is not None else float("nan")
-                marks["t0"] = now
+                marks["cpu0"] = cpu if cpu is not None else unknown
+                t0 = now
                 in_window = True
             elif line.startswith("window-end"):
-                marks["cpu1"] = cpu if cpu is not None else float("nan")
+                marks["cpu1"] = cpu if cpu is not None else unknown
                 in_window = False
             last = line
         proc.wait(10)
@@ -467,7 +478,9 @@ def run_loadgen(
             proc.wait(5)
     result: dict[str, Any] = json.loads(last)
     if "cpu0" in marks and "cpu1" in marks:
-        result["target_cpu_s"] = round(marks["cpu1"] - marks["cpu0"], 3)
+        (user0, sys0), (user1, sys1) = marks["cpu0"], marks["cpu1"]
+        result["target_cpu_s"] = round(user1 + sys1 - user0 - sys0, 3)
+        result["target_sys_s"] = round(sys1 - sys0, 3)
     if rss:
         result["rss_kb_samples"] = rss
     return result
