@@ -31,6 +31,7 @@ import contextlib
 import http
 import inspect
 import logging
+import random
 import ssl as ssl_module
 import time
 from collections.abc import Callable, Mapping
@@ -105,6 +106,23 @@ class _RelayConnection(ServerConnection):
     def connection_lost(self, exc: Exception | None) -> None:
         super().connection_lost(exc)
         self._refresh()
+
+    def start_keepalive(self) -> None:
+        """websockets' keepalive, its first ping at a random point of the first interval.
+
+        Connections opened together (every dashboard reconnecting after a restart, or a
+        load test) would otherwise ping, and hear their pongs, in the same second every
+        ``ping_interval``, for as long as they live: at 1,000 subscribers that is about
+        0.1 s of the event loop's time in one burst, long enough to fall several frames
+        behind the source. Spread over the interval it is a few pings per frame."""
+        if self.ping_interval is not None:
+            self.keepalive_task = self.loop.create_task(
+                self._staggered_keepalive(random.uniform(0.0, self.ping_interval))
+            )
+
+    async def _staggered_keepalive(self, offset: float) -> None:
+        await asyncio.sleep(offset)
+        await self.keepalive()
 
 
 class WebSocketSink:

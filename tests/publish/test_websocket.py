@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import socket
 import struct
 import time
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -14,6 +16,7 @@ import pytest
 from prometheus_client.parser import text_string_to_metric_families
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import InvalidStatus
+from websockets.frames import Frame, Opcode
 
 from relay.hub import CLOSE_TOO_SLOW
 from relay.security import AccessPolicy
@@ -442,6 +445,58 @@ async def test_direct_writes_interleave_with_the_librarys_own_frames() -> None:
         await asyncio.wait_for(latency, 5)
     seqs = [m["seq"] for m in msgs]  # type: ignore[index]
     assert seqs == list(range(seqs[0], seqs[0] + 90))
+
+
+class _PingLog(ClientConnection):
+    """A websockets client that notes when each of the relay's keepalive pings came."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.pings: list[float] = []
+
+    def process_event(self, event: Any) -> None:
+        if isinstance(event, Frame) and event.opcode is Opcode.PING:
+            self.pings.append(time.monotonic())
+        super().process_event(event)
+
+
+async def test_connections_opened_together_do_not_ping_together() -> None:
+    """Twelve subscribers connect within a few milliseconds. Each gets its first keepalive
+    ping within two intervals (a random point of the first, then the interval), answers
+    it and stays; and their pings are spread over the interval instead of arriving in
+    the same instant (websockets' own keepalive would ping them all one interval after
+    they opened: within the few milliseconds it took to open them)."""
+    interval = 1.0
+    async with (
+        running_relay(ping_interval=interval) as relay,
+        contextlib.AsyncExitStack() as stack,
+    ):
+        conns: list[tuple[float, _PingLog]] = []
+        for _ in range(12):
+            ws = await stack.enter_async_context(
+                connect(
+                    relay.url("format=json&fields=position&rate=10"), create_connection=_PingLog
+                )
+            )
+            conns.append((time.monotonic(), ws))  # type: ignore[arg-type]
+        opened_within = conns[-1][0] - conns[0][0]
+        readers = [asyncio.create_task(_drain(ws)) for _, ws in conns]
+        await until(lambda: all(ws.pings for _, ws in conns), 2 * interval + 1.0)
+        await asyncio.sleep(0.2)  # the pongs arrive; a missing one would close the connection
+        for task in readers:
+            task.cancel()
+        assert all(ws.state.name == "OPEN" for _, ws in conns)
+    firsts = [ws.pings[0] - opened for opened, ws in conns]
+    assert all(interval - 0.05 <= f <= 2 * interval + 0.3 for f in firsts), firsts
+    at = sorted(ws.pings[0] for _, ws in conns)
+    assert opened_within < 0.3, opened_within
+    assert at[-1] - at[0] >= 0.3, at  # 12 uniform draws over 1 s: a narrower range is ~1e-5
+
+
+async def _drain(ws: ClientConnection) -> None:
+    with contextlib.suppress(Exception):
+        async for _ in ws:
+            pass
 
 
 async def test_sequential_over_websocket_catches_up_after_a_pause() -> None:
