@@ -59,6 +59,9 @@ def check_figures(p: fanout.Point) -> None:
         assert isinstance(r[key], float) and r[key] >= 0.0
     assert r["p50_ms"] <= r["p99_ms"] <= r["p999_ms"]
     assert r["target_cpu_s"] >= 0.0 and r["target_us_per_msg"] is not None
+    # the kernel's part of it (stime), never more than the whole
+    assert 0.0 <= r["target_sys_s"] <= r["target_cpu_s"] + 0.001  # rounding
+    assert r["target_sys_us_per_msg"] <= r["target_us_per_msg"] + 0.01
     assert r["vmhwm_mb"] > 0.0
     assert r["loadgen_cpu_s"] > 0.0
     fmts = {v["variant"] for v in r["variants"] if v["subscribers"]}
