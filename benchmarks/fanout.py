@@ -417,6 +417,7 @@ def run_loadgen(
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True)
     lines: queue.Queue[tuple[str, tuple[float, float] | None]] = queue.Queue()
     marks: dict[str, tuple[float, float]] = {}
+    unknown = (float("nan"), float("nan"))  # the target's CPU could not be read
     t0 = 0.0
 
     def reader() -> None:
@@ -457,7 +458,6 @@ def run_loadgen(
                 continue
             if line == "":
                 break
-            unknown = (float("nan"), float("nan"))
             if line.startswith("window-start"):
                 marks["cpu0"] = cpu if cpu is not None else unknown
                 t0 = now

@@ -113,8 +113,8 @@ class _RelayConnection(ServerConnection):
         Connections opened together (every dashboard reconnecting after a restart, or a
         load test) would otherwise ping, and hear their pongs, in the same second every
         ``ping_interval``, for as long as they live, and each ping and pong ends the
-        connection's direct path until the next frame. With 1,000 of them that burst put
-        the relay several frames behind its source: a 60 s soak at 1,000 subscribers
+        connection's direct path until the next frame. With 1,000 of them the relay skipped
+        frames in the seconds after each round: a 60 s soak at 1,000 subscribers
         delivered 84-85% of frames with websockets' own timing, 91-94% staggered."""
         if self.ping_interval is not None:
             self.keepalive_task = self.loop.create_task(
