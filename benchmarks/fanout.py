@@ -721,12 +721,12 @@ def relay_costs(quick: bool = False) -> list[dict[str, object]]:
     th = threading.Thread(target=drain, daemon=True)
     th.start()
 
-    def send_cost() -> float:
+    def send_cost(data: bytes = message) -> float:
         best = float("inf")
         for _ in range(5):
             c0 = time.thread_time()
             for _ in range(n):
-                tx.send(message)
+                tx.sendall(data)
             best = min(best, (time.thread_time() - c0) / n * 1e6)
             time.sleep(0.02)
         return best
@@ -776,6 +776,9 @@ def relay_costs(quick: bool = False) -> list[dict[str, object]]:
 
     rows.append({"work": "socket.send 9.5 KB to loopback (kernel, per message)",
                  "us": round(send_cost(), 2)})  # fmt: skip
+    # what Hub.batch saves: the frames of one read joined into one send
+    rows.append({"work": "socket.send 19 KB, two 9.5 KB frames joined (kernel, per call)",
+                 "us": round(send_cost(message * 2), 2)})  # fmt: skip
     c_cost = send_all_cost()
     rows.append({"work": "relay._fanout.send_all 9.5 KB, 50 sockets a call (per message)",
                  "us": round(c_cost, 2) if c_cost is not None else "not built"})  # fmt: skip

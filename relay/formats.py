@@ -249,6 +249,9 @@ class Framing:
     """How one transport frames payloads; ``key`` names it in the per-entry caches."""
 
     key = "raw"
+    joins = False
+    """Frames written back to back in one write stay apart for the reader (a byte stream
+    with its own framing): the hub may then write several at once (``Hub.batch``)."""
 
     def frame(self, payload: bytes, text: bool, fmt: str) -> bytes:
         """A frame message ready to write."""
@@ -264,6 +267,7 @@ class WebSocketFraming(Framing):
     for msgpack subscribers)."""
 
     key = "ws"
+    joins = True
 
     def frame(self, payload: bytes, text: bool, fmt: str) -> bytes:
         return websocket_frame(payload, text)
@@ -279,6 +283,7 @@ class TcpFraming(Framing):
     Neuron frames back to back. Control messages only where the format has room."""
 
     key = "tcp"
+    joins = True
 
     def frame(self, payload: bytes, text: bool, fmt: str) -> bytes:
         return payload + b"\n" if fmt == "json" else payload

@@ -20,6 +20,10 @@ The live path, per frame (performance.md, "Consequences for the design"):
    (:mod:`relay.fanout`) in one ``send_all`` call for those whose socket may be written
    directly, and for the others the inner loop ``if can_write(): write(data)`` over a
    plain list.
+   Frames that came in one read (the relay is behind its source) are written together:
+   inside :meth:`Hub.batch` each group's frames are held, each framed as its own
+   message, and written as one joined ``bytes`` per subscriber when the read is done,
+   since the kernel's cost of a write is mostly per write, not per byte.
 4. A subscriber whose transport is over its bound misses the frame. It leaves the
    up-to-date list: a ``latest`` one is retried on the next frame with ``dropped`` spliced
    into the payload (cached per value, so ``dropped=0`` stays shared); a ``sequential``
@@ -38,7 +42,7 @@ import logging
 import math
 import secrets
 from collections import Counter, deque
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -198,6 +202,10 @@ class _Group:
         self.frames = 0
         self.bytes = 0
         self.last_len = 0
+        self.last_count = 0
+        """Bytes and frames of the last write (more than one frame when held, see
+        :meth:`Hub.batch`)."""
+        self.held: _Held | None = None
         self.render_failed = False
         self.shed = 0
         """Frames this group's gate passed but the hub did not deliver live because a
@@ -214,6 +222,19 @@ class _Group:
 
     def __len__(self) -> int:
         return len(self.clean) + len(self.dirty) + len(self.behind)
+
+
+@dataclass(slots=True)
+class _Held:
+    """A group's frames held back by :meth:`Hub.batch`, to be written as one."""
+
+    cum0: int
+    """The gate count of the last frame the group's up-to-date subscribers had."""
+    cum: int = 0
+    """The gate count of the newest held frame."""
+    shed: int = 0
+    entries: list[Entry] = field(default_factory=list)
+    parts: list[bytes] = field(default_factory=list)
 
 
 @dataclass(slots=True)
@@ -329,6 +350,11 @@ class Hub:
         """Of those, sockets that took part of a frame (or none): the rest went through
         the transport."""
         self._shed_logged = -math.inf
+        self._holding = 0
+        self._held: list[_Group] = []
+        """Groups with frames held by :meth:`batch`, in the order they were first held."""
+        self.batched_writes = 0
+        """Writes that carried more than one frame (:meth:`batch`)."""
         self.stalled_closed = 0
         self.encode_errors = 0
         self.latency_counts = [0] * (len(LATENCY_BUCKETS) + 1)
@@ -448,6 +474,28 @@ class Hub:
                 fn(entry)
             except Exception:
                 logger.exception("ingest listener %r failed", fn)
+
+    @contextlib.contextmanager
+    def batch(self) -> Iterator[None]:
+        """Frames published inside are written together when it ends: for each group, its
+        frames joined into one write per subscriber instead of one write per frame.
+
+        A source calls it around the frames of one read (``StreamFeeder``): several
+        frames in one read mean the relay is behind its source, and the kernel's cost of
+        a write to a socket is mostly per write, not per byte, so one write of two frames
+        costs far less than two. Each frame is still its own message (the transport's
+        framing: WebSocket messages, lines, msgpack objects, Axis Neuron frames back to
+        back); a framing without a byte stream (``Framing.joins`` False) is written per
+        frame as before. Nested calls join the outermost."""
+        self._holding += 1
+        try:
+            yield
+        finally:
+            self._holding -= 1
+            if not self._holding:
+                held, self._held = self._held, []
+                for group in held:
+                    self._release(group)
 
     def set_source_state(self, state: SourceState, detail: str = "") -> None:
         """The source lost its input, is reconnecting, or ended (LIVE comes with frames)."""
@@ -696,13 +744,13 @@ class Hub:
         self._join(rec, BEHIND)
         self._request_catch_up(rec)
 
-    def _fell_behind(self, rec: Subscriber, entry: Entry, now: float, shed: int = 0) -> None:
-        """``rec`` (up to date so far) could not take ``entry``, nor the ``shed`` frames
-        skipped before it."""
+    def _fell_behind(self, rec: Subscriber, entry: Entry, now: float, cum: int) -> None:
+        """``rec`` (up to date so far) could not take the group's last write, which began
+        with ``entry``; ``cum`` is the gate count of the last frame it had."""
         group = rec.group
-        # It had every frame this group delivered before this one.
-        cum = group.gate.cum - 1 - shed
-        self._off_live(rec, entry, group.frames - 1, group.bytes - group.last_len, cum)
+        # It had every frame this group wrote before the last write.
+        frames, size = group.frames - group.last_count, group.bytes - group.last_len
+        self._off_live(rec, entry, frames, size, cum)
         rec.blocked_since = now
         rec.episodes += 1
         logger.warning(
@@ -802,6 +850,8 @@ class Hub:
         plan = group.plan
         if plan is not None and plan.epoch == group.epoch[0] and not plan.sequential:
             return  # nobody to move (the common case: every subscriber takes the latest)
+        if group.held is not None:
+            self._release(group)  # the frames held before this one, before any moves
         sequential = [r for r in group.clean if r.subscription.policy == "sequential"]
         if sequential:
             group.touch()
@@ -822,10 +872,50 @@ class Hub:
                 group.render_failed = True
                 logger.exception("rendering %s for subscribers failed", group.fmt)
             return
+        cum = group.gate.cum
+        if self._holding and group.framing.joins:
+            held = group.held
+            if held is None:
+                held = group.held = _Held(cum0=cum - 1 - shed)
+                self._held.append(group)
+            held.cum = cum
+            held.shed += shed
+            held.entries.append(entry)
+            held.parts.append(data)
+            return
+        self._write(group, (entry,), data, shed=shed, cum0=cum - 1 - shed, cum=cum)
+
+    def _release(self, group: _Group) -> None:
+        """Write the frames :meth:`batch` held for ``group``, as one."""
+        held, group.held = group.held, None
+        if held is None or group.key not in self._groups:
+            return
+        parts = held.parts
+        if len(parts) > 1:
+            self.batched_writes += 1
+        data = parts[0] if len(parts) == 1 else b"".join(parts)
+        self._write(group, held.entries, data, shed=held.shed, cum0=held.cum0, cum=held.cum)
+
+    def _write(
+        self,
+        group: _Group,
+        entries: Sequence[Entry],
+        data: bytes,
+        *,
+        shed: int,
+        cum0: int,
+        cum: int,
+    ) -> None:
+        """``data``, the frames ``entries`` of ``group`` (framed, joined), to its
+        subscribers. ``shed``: frames skipped before them (told in their ``dropped``);
+        ``cum0``: the gate count of the last frame the up-to-date subscribers had;
+        ``cum``: that of the last of ``entries``."""
+        count = len(entries)
         n = len(data)
-        group.frames += 1
+        group.frames += count
         group.bytes += n
         group.last_len = n
+        group.last_count = count
         clean = group.clean
         missed: list[Subscriber] = []
         broken: list[Subscriber] = []
@@ -840,7 +930,7 @@ class Hub:
                     missed.append(rec)
             except Exception:
                 broken.append(rec)
-        sent = len(clean) - len(missed) - len(broken)
+        sent = (len(clean) - len(missed) - len(broken)) * count
         if shed:  # what the frame's dropped told those that got it
             failed = {id(rec) for rec in (*missed, *broken)}
             for rec in clean:
@@ -848,7 +938,7 @@ class Hub:
                     self._report_dropped(rec, shed)
         now = self._now()
         if group.dirty:
-            sent += self._deliver_dirty(group, entry, now)
+            sent += self._deliver_dirty(group, entries[-1], now, cum)
         if missed:
             group.touch()
             if len(missed) > 8:  # many at once: one pass over the list, not one each
@@ -861,21 +951,22 @@ class Hub:
         for rec in missed:
             if rec.gone is not None and rec.gone():
                 # Closing, not slow: its publisher is ending it. Off the live list
-                # already; fold its counters as of the previous frame, then forget it
+                # already; fold its counters as of the previous write, then forget it
                 # (once every other missed one is back in a list of the group).
-                rec.sent_extra += group.frames - 1 - rec.base_frames
-                rec.bytes_extra += group.bytes - group.last_len - rec.base_bytes
+                rec.sent_extra += group.frames - count - rec.base_frames
+                rec.bytes_extra += group.bytes - n - rec.base_bytes
                 rec.state = DIRTY
                 gone.append(rec)
                 continue
-            self._fell_behind(rec, entry, now, shed)
+            self._fell_behind(rec, entries[0], now, cum0)
         for rec in gone:
             self.unsubscribe(rec)
         for rec in broken:
             self._broken(rec)
         self.frames_sent += sent
         if self._clock is not None:
-            self._observe(now - entry.t)
+            for entry in entries:
+                self._observe(now - entry.t)
         if group.behind:
             for rec in list(group.behind):
                 if rec.catch_up_hook is None:
@@ -943,9 +1034,9 @@ class Hub:
             sequential=sequential,
         )
 
-    def _deliver_dirty(self, group: _Group, entry: Entry, now: float) -> int:
-        """Skipping subscribers: the frame with their ``dropped`` if they can take it."""
-        cum = group.gate.cum
+    def _deliver_dirty(self, group: _Group, entry: Entry, now: float, cum: int) -> int:
+        """Skipping subscribers: ``entry`` (``cum`` its gate count) with their ``dropped``
+        if they can take it."""
         by_dropped: dict[int, bytes] = {}
         sent = 0
         for rec in list(group.dirty):
@@ -1175,6 +1266,7 @@ class Hub:
                 "mode": FANOUT_MODE,
                 "direct_writes": self.direct_writes,
                 "handoffs": self.handoffs,
+                "batched_writes": self.batched_writes,
             },
             "stalled_closed": self.stalled_closed,
             "encodes": dict(self.encodes),

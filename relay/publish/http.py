@@ -215,6 +215,11 @@ class _HubCollector:
             value=fanout["handoffs"],
         )
         yield CounterMetricFamily(
+            "relay_batched_writes",
+            "Writes that carried several frames of one read (relay behind its source)",
+            value=fanout["batched_writes"],
+        )
+        yield CounterMetricFamily(
             "relay_subscribers_stalled",
             "Subscribers closed by the stall watchdog",
             value=s["stalled_closed"],

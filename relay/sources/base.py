@@ -48,6 +48,10 @@ class IngestSink(Protocol):
         (only to a sink with ``sheds_superseded``): a newer frame of the same avatar came
         in the same read, so this one need not be sent to up-to-date subscribers."""
 
+    # Optional: ``batch()``, a context manager: frames published inside it are written
+    # together when it ends (the hub's Hub.batch; StreamFeeder uses it for a read that
+    # holds several frames).
+
     def set_source_state(self, state: SourceState, detail: str = "") -> None:
         """The source connected, lost its input, is reconnecting, or ended."""
 

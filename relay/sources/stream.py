@@ -10,6 +10,9 @@ the sink synchronously:
 - ``BytesDiscarded`` -> ``sink.bytes_discarded(count, reason)``;
 - ``HeaderReceived`` (a string stream's channel header) is counted, nothing else.
 
+The events of a read that holds more than one go to the sink inside ``sink.batch()`` when
+it has one (the hub: their writes are joined, one per subscriber).
+
 One feeder is one byte stream: a new TCP connection, a new serial session or a new UDP
 sender gets a fresh one, so a stream always starts clean (calc-stream.md section 2,
 re-synchronising).
@@ -21,6 +24,7 @@ import logging
 import random
 import time
 from collections.abc import Callable
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol
 
@@ -74,7 +78,8 @@ SUPERSEDE_AFTER = 6
 """Frames of one avatar in one read from which all but the newest are not sent live
 (``Hub.publish``, ``live=False``): at 120 Hz the relay is then at least 40 ms behind its
 source, and doing every frame's work would keep it behind. Shorter hiccups (a time slice
-lost to another process, a garbage collection) still deliver every frame, a little late."""
+lost to another process, a garbage collection) still deliver every frame, a little late,
+the frames of one read written together (``Hub.batch``)."""
 
 
 @dataclass
@@ -123,6 +128,9 @@ class StreamFeeder:
         self.counters = counters
         self.listener = listener
         self._sheds = bool(getattr(sink, "sheds_superseded", False))
+        self._batch: Callable[[], AbstractContextManager[None]] | None = getattr(
+            sink, "batch", None
+        )
         self.frames = 0
         """Frames this stream delivered (a connection that delivered frames resets the
         backoff)."""
@@ -160,9 +168,18 @@ class StreamFeeder:
         self._drain(t)
 
     def _drain(self, t: float) -> None:
+        events = self.decoder.events_received()
+        if len(events) > 1 and self._batch is not None:
+            # Several frames in one read: the relay is behind its source, so they go out
+            # together, one write per subscriber (Hub.batch)
+            with self._batch():
+                self._publish(events, t)
+        else:
+            self._publish(events, t)
+
+    def _publish(self, events: list[Event], t: float) -> None:
         c = self.counters
         sink = self.sink
-        events = self.decoder.events_received()
         newest = self._superseding(events)
         for i, ev in enumerate(events):
             if isinstance(ev, FrameReceived):

@@ -6,8 +6,11 @@ import msgpack
 import numpy as np
 import orjson
 
+from relay.hub import Hub
 from relay.model import Frame
-from relay.protocol.binary import encode_frame
+from relay.protocol.binary import BinaryDecoder, encode_frame
+from relay.ring import Ring
+from relay.sources.stream import StreamCounters, StreamFeeder
 
 
 def make_frame(
@@ -67,3 +70,31 @@ def frame_messages(sink: MemorySink) -> list[dict[str, object]]:
         if msg["type"] == "frame":
             out.append(msg)
     return out
+
+
+class FedHub:
+    """A hub fed through a real StreamFeeder and binary decoder, one read at a time."""
+
+    def __init__(self) -> None:
+        self.clock = Clock()
+        self.hub = Hub(Ring(max_frames=256), clock=self.clock)
+        self.counters = StreamCounters()
+        self.feeder = StreamFeeder(self.hub, BinaryDecoder(), self.counters)
+        self.next = 0
+
+    def read(self, n: int, avatars: tuple[int, ...] = (0,)) -> list[int]:
+        """One read holding the next ``n`` frames of each avatar; their frame indices."""
+        chunk = b""
+        indices = []
+        for _ in range(n):
+            for avatar in avatars:
+                chunk += make_frame(self.next, avatar=avatar, bones=21)[1]
+            indices.append(self.next)
+            self.next += 1
+        self.feed(chunk, n)
+        return indices
+
+    def feed(self, chunk: bytes, frames: int) -> None:
+        """``chunk`` as one read, ``frames`` frame intervals after the previous one."""
+        self.clock.now += frames / 120
+        self.feeder.feed(chunk, self.clock.now)

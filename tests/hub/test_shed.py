@@ -6,39 +6,13 @@ from __future__ import annotations
 
 import pytest
 
-from relay.hub import Hub
 from relay.protocol.binary import BinaryDecoder
-from relay.ring import Ring
-from relay.sources.stream import SUPERSEDE_AFTER, StreamCounters, StreamFeeder
-from tests.hub.frames import Clock, MemorySink, frame_messages, make_frame
-
-
-class Relay:
-    """A hub fed through a real StreamFeeder and binary decoder, chunk by chunk."""
-
-    def __init__(self) -> None:
-        self.clock = Clock()
-        self.hub = Hub(Ring(max_frames=256), clock=self.clock)
-        self.counters = StreamCounters()
-        self.feeder = StreamFeeder(self.hub, BinaryDecoder(), self.counters)
-        self.next = 0
-
-    def read(self, n: int, avatars: tuple[int, ...] = (0,)) -> list[int]:
-        """One read holding the next ``n`` frames of each avatar; their frame indices."""
-        chunk = b""
-        indices = []
-        for _ in range(n):
-            for avatar in avatars:
-                chunk += make_frame(self.next, avatar=avatar, bones=21)[1]
-            indices.append(self.next)
-            self.next += 1
-        self.clock.now += n / 120
-        self.feeder.feed(chunk, self.clock.now)
-        return indices
+from relay.sources.stream import SUPERSEDE_AFTER
+from tests.hub.frames import FedHub, MemorySink, frame_messages
 
 
 def test_a_read_of_many_frames_sends_latest_subscribers_only_the_newest() -> None:
-    relay = Relay()
+    relay = FedHub()
     latest, sequential = MemorySink(), MemorySink()
     h_latest = relay.hub.subscribe(relay.hub.parse("format=json"), latest)
     h_seq = relay.hub.subscribe(relay.hub.parse("format=json&policy=sequential"), sequential)
@@ -64,7 +38,7 @@ def test_a_read_of_many_frames_sends_latest_subscribers_only_the_newest() -> Non
 
 
 def test_a_few_frames_per_read_are_all_sent() -> None:
-    relay = Relay()
+    relay = FedHub()
     sink = MemorySink()
     relay.hub.subscribe(relay.hub.parse("format=msgpack"), sink)
     for _ in range(5):
@@ -76,7 +50,7 @@ def test_a_few_frames_per_read_are_all_sent() -> None:
 
 
 def test_avatars_are_judged_apart() -> None:
-    relay = Relay()
+    relay = FedHub()
     sink = MemorySink()
     relay.hub.subscribe(relay.hub.parse("format=json"), sink)
     relay.read(SUPERSEDE_AFTER, avatars=(0, 1))
@@ -95,7 +69,7 @@ def test_avatars_are_judged_apart() -> None:
 
 
 def test_a_subscriber_that_also_cannot_write_is_told_every_frame_it_missed() -> None:
-    relay = Relay()
+    relay = FedHub()
     fast, slow = MemorySink(), MemorySink()
     relay.hub.subscribe(relay.hub.parse("format=json"), fast)
     h_slow = relay.hub.subscribe(relay.hub.parse("format=json"), slow)
@@ -114,7 +88,7 @@ def test_a_subscriber_that_also_cannot_write_is_told_every_frame_it_missed() -> 
 
 @pytest.mark.parametrize("options", ["format=binary", "format=json&rate=60"])
 def test_binary_and_decimated_subscribers(options: str) -> None:
-    relay = Relay()
+    relay = FedHub()
     sink = MemorySink()
     handle = relay.hub.subscribe(relay.hub.parse(options), sink)
     for _ in range(150):  # more than a second, so the 60 Hz grid settles

@@ -21,6 +21,7 @@ from relay.publish.websocket import WebSocketPublisher
 from relay.ring import Ring
 from relay.security import AccessPolicy
 from relay.sources.base import IngestSink, Source, SourceState, Wire
+from relay.sources.stream import StreamCounters, StreamFeeder, make_decoder
 
 
 class ScriptedSource(Source):
@@ -30,9 +31,18 @@ class ScriptedSource(Source):
     kind = "test"
 
     def __init__(
-        self, rate: float = 120.0, bones: int = 59, avatars: int = 1, wire: Wire = "binary"
+        self,
+        rate: float = 120.0,
+        bones: int = 59,
+        avatars: int = 1,
+        wire: Wire = "binary",
+        burst: int = 1,
     ) -> None:
+        """``burst`` > 1: every ``burst`` frame intervals, that many frames of each avatar
+        in one chunk through a real :class:`StreamFeeder`, as a byte-stream source reads
+        them when the relay is behind (its hub then writes them together)."""
         super().__init__("test://")
+        self.burst = burst
         self.wire: Wire = wire
         self.rate = rate
         self.bones = bones
@@ -61,6 +71,8 @@ class ScriptedSource(Source):
         loop = asyncio.get_running_loop()
         start = loop.time()
         k = 0
+        feeder = StreamFeeder(sink, make_decoder(self.wire, "auto"), StreamCounters())
+        chunk = b""
         while True:
             if not self.running.is_set():
                 await self.running.wait()
@@ -71,8 +83,14 @@ class ScriptedSource(Source):
             for avatar in range(self.avatars):
                 frame, raw = self.make(self.index, avatar)
                 self.sent[(avatar, frame.frame_index)] = (frame, raw)
-                sink.publish(frame, raw, time.time(), self.wire)
+                if self.burst == 1:
+                    sink.publish(frame, raw, time.time(), self.wire)
+                else:
+                    chunk += raw
             self.index += 1
+            if chunk and self.index % self.burst == 0:
+                feeder.feed(chunk, time.time())
+                chunk = b""
             k += 1
 
 
@@ -107,6 +125,7 @@ async def running_relay(
     stale_after: float | None = 0.3,
     avatars: int = 1,
     wire: Wire = "binary",
+    burst: int = 1,
     tcp: tuple[str | None, ...] = (),
     tcp_write_limit: int = 256 * 1024,
     tcp_send_buffer: int | None = None,
@@ -119,7 +138,7 @@ async def running_relay(
         stall_after=stall_after,
         clock=time.time,
     )
-    source = ScriptedSource(rate=rate, avatars=avatars, wire=wire)
+    source = ScriptedSource(rate=rate, avatars=avatars, wire=wire, burst=burst)
     hub.attach_source(source)
     ws = WebSocketPublisher(hub, "127.0.0.1", 0, policy=policy, **ws_options)  # type: ignore[arg-type]
     await ws.start()

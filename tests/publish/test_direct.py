@@ -25,12 +25,15 @@ def _slow_socket(rcvbuf: int = 4096) -> socket.socket:
     return sock
 
 
-async def test_partial_writes_over_websocket_leave_every_frame_whole(write_path: str) -> None:
-    """A slow reader behind a small send buffer: its socket takes parts of frames; the
-    rest goes through the transport. Every binary frame must arrive byte-identical to the
-    source's, in order, never twice."""
+@pytest.mark.parametrize("burst", [1, 3], ids=["frame-per-read", "3-per-read"])
+async def test_partial_writes_over_websocket_leave_every_frame_whole(
+    write_path: str, burst: int
+) -> None:
+    """A slow reader behind a small send buffer: its socket takes parts of frames (or of
+    the frames of one read, written together); the rest goes through the transport. Every
+    binary frame must arrive byte-identical to the source's, in order, never twice."""
     async with running_relay(
-        ring_frames=512, stall_after=10.0, write_limit=32 * 1024, send_buffer=4096
+        ring_frames=512, stall_after=10.0, write_limit=32 * 1024, send_buffer=4096, burst=burst
     ) as relay:
         slow = _slow_socket()
         await asyncio.get_running_loop().sock_connect(slow, ("127.0.0.1", relay.ws.port))
@@ -62,6 +65,7 @@ async def test_partial_writes_over_websocket_leave_every_frame_whole(write_path:
             assert data == sent[(0, indices[-1])][1]  # whole, and the source's own bytes
         assert indices == sorted(set(indices))  # in order, never twice
     assert status["fanout"]["mode"] == FANOUT_MODE
+    assert (relay.hub.batched_writes > 0) == (burst > 1)
     if write_path == "c-fanout":
         assert relay.hub.direct_writes > 0
         assert relay.hub.handoffs > 0  # the slow socket really took partial frames
@@ -70,9 +74,13 @@ async def test_partial_writes_over_websocket_leave_every_frame_whole(write_path:
         assert relay.hub.direct_writes == 0
 
 
-async def test_partial_writes_over_tcp_leave_every_line_and_frame_whole(write_path: str) -> None:
+@pytest.mark.parametrize("burst", [1, 3], ids=["frame-per-read", "3-per-read"])
+async def test_partial_writes_over_tcp_leave_every_line_and_frame_whole(
+    write_path: str, burst: int
+) -> None:
     async with running_relay(
         tcp=("format=binary", None),
+        burst=burst,
         ring_frames=512,
         stall_after=10.0,
         tcp_write_limit=32 * 1024,
@@ -116,6 +124,7 @@ async def test_partial_writes_over_tcp_leave_every_line_and_frame_whole(write_pa
     for m in frame_msgs:  # the source's own values (native contract), as float32
         position = sent[(0, m["frame"])][0].data[:, 0:3]
         assert np.array_equal(np.asarray(m["position"], dtype=np.float32), position)
+    assert (relay.hub.batched_writes > 0) == (burst > 1)
     if write_path == "c-fanout":
         assert relay.hub.handoffs > 0
 
