@@ -213,9 +213,10 @@ def summarize(points: Sequence[Point], extra: dict[str, Any]) -> dict[str, Any]:
         cap = summary["capacity"].get(sc)
         if not cap or "relay" not in cap:
             continue
-        limit_name = max(
-            (t for t in cap if t.startswith("wirelimit")), key=lambda t: cap[t], default=None
-        )
+        # the wire's limit as the issue defines it: one write per frame (the joining
+        # C limit is information only, below)
+        per_frame = [t for t in cap if t.startswith("wirelimit") and not t.endswith("-joined")]
+        limit_name = max(per_frame, key=lambda t: cap[t], default=None)
         if limit_name:
             lim = cap[limit_name]
             add(
@@ -276,6 +277,17 @@ def summarize(points: Sequence[Point], extra: dict[str, Any]) -> dict[str, Any]:
                     f"{rp} vs {lp} ms ({l1000.target}) = {rp / lp:.2f}x",
                     rp <= 1.25 * lp,
                 )
+        j1000 = at(points, "ws-mix12", "wirelimit-c-joined", 1000)
+        if j1000 is not None:
+            rp, jp = r1000.result.get("p99_ms"), j1000.result.get("p99_ms")
+            jd = j1000.result.get("delivered")
+            add(
+                "ws-mix12 at 1,000 against the C limit that joins the frames of a read "
+                "(information)",
+                f"relay p99 {rp} ms, {100 * d:.2f}%; wirelimit-c-joined p99 {jp} ms, "
+                f"{'-' if jd is None else f'{100 * jd:.2f}%'}",
+                None,
+            )
     stuck = [p for p in points if p.scenario == "slow-subscriber"]
     base = next((p for p in stuck if not p.stuck), None)
     slow = next((p for p in stuck if p.stuck), None)
@@ -372,7 +384,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     ap.add_argument(
         "--targets",
-        default="relay,wirelimit-c,wirelimit-py,naive",
+        default="relay,wirelimit-c,wirelimit-c-joined,wirelimit-py,naive",
         help="comma-separated targets (default: all)",
     )
     ap.add_argument("--ns", help="comma-separated N to escalate through (default 10..2000)")
@@ -451,6 +463,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     c = fanout.wirelimit_c_target()
     if c is not None:
         targets["wirelimit-c"] = c
+        targets["wirelimit-c-joined"] = fanout.joined(c)
     else:
         notes.append("wirelimit-c: not measured: no C compiler (cc) or it did not compile")
     targets["wirelimit-py"] = Target("wirelimit-py", fanout.wirelimit_py_command)
@@ -508,7 +521,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         out["tcp_mix"] = list(tcp_mix)
 
         plan: list[tuple[str, str, tuple[str, ...], tuple[str, ...]]] = [
-            ("ws-mix12", "ws", mix, ("relay", "wirelimit-c", "wirelimit-py", "naive")),
+            (
+                "ws-mix12",
+                "ws",
+                mix,
+                ("relay", "wirelimit-c", "wirelimit-c-joined", "wirelimit-py", "naive"),
+            ),
             ("ws-identical", "ws", IDENTICAL, ("relay", "wirelimit-c", "wirelimit-py")),
             ("tcp-identical", "tcp", TCP_IDENTICAL, ("relay", "wirelimit-c", "wirelimit-py")),
             ("tcp-mix8", "tcp", tcp_mix, ("relay", "wirelimit-c")),
@@ -524,7 +542,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                     targets[name],
                     naive_ns if name == "naive" else ns,
                     # the issue's figures at 1,000 are on the WebSocket mix
-                    must if scenario == "ws-mix12" and name in ("relay", "wirelimit-c") else 0,
+                    must
+                    if scenario == "ws-mix12" and name.startswith(("relay", "wirelimit-c"))
+                    else 0,
                 )
                 for name in names
                 if name in targets and transport in targets[name].transports

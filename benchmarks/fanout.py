@@ -12,7 +12,11 @@ Targets:
 - ``relay``: ``relay serve --source tcp://feeder --ws ... --tcp ...?format=binary --tcp ...``;
 - ``naive``: ``benchmarks/naive.py`` (websockets, per-subscriber convert/encode/await);
 - ``wirelimit-py`` / ``wirelimit-c``: pre-encoded frames written to every socket
-  (``benchmarks/wirelimit.py``, ``benchmarks/wirelimit.c`` compiled with ``cc -O2``).
+  (``benchmarks/wirelimit.py``, ``benchmarks/wirelimit.c`` compiled with ``cc -O2``);
+- ``wirelimit-c-joined`` (information, on the WebSocket mix): the C limit writing the
+  frames of one read joined, one send per socket (``WIRELIMIT_JOIN=1``), as the relay's
+  ``Hub.batch`` does. The targets compare the relay with the per-frame limits, as the
+  issue defines the wire's limit; this one says what joining alone gives a sender.
 
 Capacity = the largest N tested with p99 <= 8.3 ms (one frame interval) and >= 99.9% of the
 frames delivered.
@@ -131,6 +135,17 @@ class Target:
     name: str
     command: Callable[[int, Endpoints], list[str]]
     transports: tuple[str, ...] = ("ws", "tcp")
+    env: dict[str, str] = field(default_factory=dict)
+    """Added to the environment of its process."""
+
+    def start(self, feeder: int, ep: Endpoints, log: Any) -> subprocess.Popen[bytes]:
+        return subprocess.Popen(
+            self.command(feeder, ep),
+            cwd=ROOT,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env={**os.environ, **self.env} if self.env else None,
+        )
 
 
 RELAY_CONFIG = """\
@@ -194,6 +209,11 @@ def wirelimit_c_target() -> Target | None:
         ]  # fmt: skip
 
     return Target("wirelimit-c", command)
+
+
+def joined(limit: Target) -> Target:
+    """``limit`` (the C wire limit) writing the frames of one read joined."""
+    return Target(f"{limit.name}-joined", limit.command, limit.transports, {"WIRELIMIT_JOIN": "1"})
 
 
 @dataclass
@@ -285,11 +305,12 @@ class Feeder:
     port: int
 
 
-def start_feeder() -> Feeder:
+def start_feeder(burst: int = 1) -> Feeder:
+    """The feeder at 120 Hz; ``burst`` frames per write (1: one frame each interval)."""
     port = free_port()
     proc = subprocess.Popen(
         [PY, "-m", "benchmarks.feeder", "--listen", f"127.0.0.1:{port}", "--rate", "120",
-         "--bones", "59", "--nice", "-10"],
+         "--bones", "59", "--nice", "-10", "--burst", str(burst)],
         cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )  # fmt: skip
     wait_port(port, proc)
@@ -355,9 +376,7 @@ def measure(
     ep = Endpoints(free_port(), free_port(), free_port())
     WORK.mkdir(parents=True, exist_ok=True)
     logf = (WORK / f"{target.name}.log").open("ab")
-    proc = subprocess.Popen(
-        target.command(feeder.port, ep), cwd=ROOT, stdout=logf, stderr=subprocess.STDOUT
-    )
+    proc = target.start(feeder.port, ep, logf)
     result: dict[str, Any] = {}
     lg_name = ""
     try:
@@ -493,9 +512,7 @@ def probe(
     _, lg_cmd = loadgen_command(loadgen)
     ep = Endpoints(free_port(), free_port(), free_port())
     logf = (WORK / f"{target.name}.log").open("ab")
-    proc = subprocess.Popen(
-        target.command(feeder.port, ep), cwd=ROOT, stdout=logf, stderr=subprocess.STDOUT
-    )
+    proc = target.start(feeder.port, ep, logf)
     try:
         listen = ep.ws if transport == "ws" else ep.tcp_negotiated
         wait_port(listen, proc)

@@ -60,10 +60,13 @@ def make_frames(n_bones: int = 59, count: int = 120) -> list[bytearray]:
 
 
 class Feeder:
-    def __init__(self, rate: float, n_bones: int) -> None:
+    def __init__(self, rate: float, n_bones: int, burst: int = 1) -> None:
         self.rate = rate
         self.frames = make_frames(n_bones)
         self.sent = 0
+        self.burst = burst
+        """Frames per write: more than one makes every read of the relay hold several,
+        as when it is behind its source (the smoke tests of joined writes)."""
 
     async def handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         sock = writer.get_extra_info("socket")
@@ -75,7 +78,7 @@ class Feeder:
         transport = writer.transport
         try:
             while not transport.is_closing():
-                due = start + k * period
+                due = start + (k + self.burst - 1) * period
                 delay = due - time.monotonic()
                 if delay > 0:
                     await asyncio.sleep(delay)
@@ -84,21 +87,24 @@ class Feeder:
                     start = time.monotonic()
                     k = 0
                     continue
-                buf = self.frames[k % len(self.frames)]
-                struct.pack_into("<I", buf, FRAME_INDEX_OFFSET, k & 0xFFFFFFFF)
-                STAMP.pack_into(buf, STAMP_OFFSET, time.time())
+                out = b""
+                for _ in range(self.burst):
+                    buf = self.frames[k % len(self.frames)]
+                    struct.pack_into("<I", buf, FRAME_INDEX_OFFSET, k & 0xFFFFFFFF)
+                    STAMP.pack_into(buf, STAMP_OFFSET, time.time())
+                    out += buf
+                    k += 1
                 if transport.get_write_buffer_size() < 1 << 20:
-                    transport.write(bytes(buf))
-                self.sent += 1
-                k += 1
+                    transport.write(out)
+                self.sent += self.burst
         except (ConnectionError, OSError):
             pass
         finally:
             writer.close()
 
 
-async def main_async(host: str, port: int, rate: float, bones: int) -> None:
-    feeder = Feeder(rate, bones)
+async def main_async(host: str, port: int, rate: float, bones: int, burst: int = 1) -> None:
+    feeder = Feeder(rate, bones, burst)
     server = await asyncio.start_server(feeder.handle, host, port)
     bound = server.sockets[0].getsockname()
     print(f"feeder tcp://{bound[0]}:{bound[1]}", flush=True)
@@ -111,6 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--listen", default="127.0.0.1:0")
     p.add_argument("--rate", type=float, default=120.0)
     p.add_argument("--bones", type=int, default=59)
+    p.add_argument("--burst", type=int, default=1, help="frames per write (default 1)")
     p.add_argument(
         "--nice",
         type=int,
@@ -119,12 +126,14 @@ def main(argv: list[str] | None = None) -> int:
         "machine, so keep its clock steady when the shared cores are busy (best effort)",
     )
     args = p.parse_args(argv)
+    if not 1 <= args.burst <= 16:
+        p.error("--burst must be 1..16")
     if args.nice:
         with contextlib.suppress(OSError):
             os.nice(args.nice)
     host, _, port = args.listen.rpartition(":")
     with contextlib.suppress(KeyboardInterrupt):
-        asyncio.run(main_async(host, int(port), args.rate, args.bones))
+        asyncio.run(main_async(host, int(port), args.rate, args.bones, args.burst))
     return 0
 
 

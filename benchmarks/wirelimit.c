@@ -7,6 +7,10 @@
  * socket buffer is full (EAGAIN) misses the frame; a partial write is finished via EPOLLOUT
  * before that connection gets another frame.
  *
+ * With WIRELIMIT_JOIN=1 in the environment, the frames of one read (every frame the
+ * feeder's socket holds when it is read, up to JOIN_MAX) are written joined, one send per
+ * connection, as the relay's Hub.batch does: the limit of a sender that joins them.
+ *
  * usage: wirelimit-c FEEDER_PORT WS_PORT TCP_PORT TCP_FORMAT JSON_TPL JSON_T_OFF JSON_SEQ_OFF
  *                    MSGPACK_TPL MSGPACK_T_OFF MSGPACK_SEQ_OFF
  *   (seq: 7 ASCII digits, 1000000 + n % 9000000, in JSON; a big-endian u32 in msgpack)
@@ -34,6 +38,8 @@
 enum { F_JSON, F_MSGPACK, F_BINARY, NFMT };
 static const char *HELLO = "{\"type\":\"hello\",\"relay\":\"wirelimit-c\"}";
 
+static void drop_client(int fd);
+
 typedef struct {
     int used, ws, live, fmt, hs;
     char in[4096];
@@ -44,6 +50,31 @@ typedef struct {
 
 static client_t *cl;
 static int epfd, maxfd;
+
+#define JOIN_MAX 16
+
+/* The same bytes to every live connection, per format and framing (0 = TCP, 1 = WS). */
+static void send_to_clients(unsigned char *m[NFMT][2], size_t ml[NFMT][2]) {
+    for (int c = 0; c <= maxfd; c++) {
+        client_t *k = &cl[c];
+        if (!k->live || k->pend_len) continue;
+        unsigned char *b = m[k->fmt][k->ws];
+        size_t len = ml[k->fmt][k->ws];
+        ssize_t w = send(c, b, len, MSG_NOSIGNAL);
+        if (w < 0) {
+            if (errno != EAGAIN && errno != EWOULDBLOCK) drop_client(c);
+            continue; /* missed this frame (these frames, joined) */
+        }
+        if ((size_t)w < len) {
+            k->pend = malloc(len - (size_t)w);
+            memcpy(k->pend, b + w, len - (size_t)w);
+            k->pend_len = len - (size_t)w;
+            k->pend_off = 0;
+            struct epoll_event ce = {.events = EPOLLIN | EPOLLOUT, .data.fd = c};
+            epoll_ctl(epfd, EPOLL_CTL_MOD, c, &ce);
+        }
+    }
+}
 
 /* ---- SHA-1 and base64 for the handshake ---- */
 static uint32_t rol(uint32_t x, int n) { return (x << n) | (x >> (32 - n)); }
@@ -243,6 +274,17 @@ int main(int argc, char **argv) {
     size_t mlen[NFMT][2];
     for (int f = 0; f < NFMT; f++)
         for (int w = 0; w < 2; w++) msg[f][w] = malloc(tlen[f] + 16);
+    const char *join_env = getenv("WIRELIMIT_JOIN");
+    int join = join_env != NULL && strcmp(join_env, "1") == 0;
+    /* joined mode: the messages of the frames read so far, back to back */
+    unsigned char *jmsg[NFMT][2];
+    size_t jlen[NFMT][2];
+    int joined = 0;
+    for (int f = 0; f < NFMT; f++)
+        for (int w = 0; w < 2; w++) {
+            jmsg[f][w] = join ? malloc(JOIN_MAX * (tlen[f] + 16)) : NULL;
+            jlen[f][w] = 0;
+        }
     struct epoll_event evs[512];
     for (;;) {
         int n = epoll_wait(epfd, evs, 512, -1);
@@ -300,25 +342,25 @@ int main(int argc, char **argv) {
                         mlen[f][0] = tlen[f];
                         if (f == F_JSON) msg[f][0][mlen[f][0]++] = '\n';
                     }
-                    for (int c = 0; c <= maxfd; c++) {
-                        client_t *k = &cl[c];
-                        if (!k->live || k->pend_len) continue;
-                        unsigned char *b = msg[k->fmt][k->ws];
-                        size_t len = mlen[k->fmt][k->ws];
-                        ssize_t w = send(c, b, len, MSG_NOSIGNAL);
-                        if (w < 0) {
-                            if (errno != EAGAIN && errno != EWOULDBLOCK) drop_client(c);
-                            continue; /* missed this frame */
-                        }
-                        if ((size_t)w < len) {
-                            k->pend = malloc(len - (size_t)w);
-                            memcpy(k->pend, b + w, len - (size_t)w);
-                            k->pend_len = len - (size_t)w;
-                            k->pend_off = 0;
-                            struct epoll_event ce = {.events = EPOLLIN | EPOLLOUT, .data.fd = c};
-                            epoll_ctl(epfd, EPOLL_CTL_MOD, c, &ce);
-                        }
+                    if (!join) {
+                        send_to_clients(msg, mlen);
+                        continue;
                     }
+                    for (int f = 0; f < NFMT; f++)
+                        for (int w = 0; w < 2; w++) {
+                            memcpy(jmsg[f][w] + jlen[f][w], msg[f][w], mlen[f][w]);
+                            jlen[f][w] += mlen[f][w];
+                        }
+                    if (++joined == JOIN_MAX) {
+                        send_to_clients(jmsg, jlen);
+                        joined = 0;
+                        memset(jlen, 0, sizeof jlen);
+                    }
+                }
+                if (joined) { /* the read is done: its frames, joined */
+                    send_to_clients(jmsg, jlen);
+                    joined = 0;
+                    memset(jlen, 0, sizeof jlen);
                 }
             } else {
                 client_t *k = &cl[fd];

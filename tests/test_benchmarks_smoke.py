@@ -124,6 +124,23 @@ def test_relay(feeder: fanout.Feeder) -> None:
     assert p.result["target_alive"]
 
 
+@pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
+def test_three_frames_per_read_reach_every_subscriber_of_the_relay_and_the_joining_limit() -> None:
+    """A feeder writing three frames at once: every read of the relay (Hub.batch) and of
+    the joining C limit holds several, and each subscriber still gets every frame as a
+    message of its own, stamped."""
+    limit = fanout.wirelimit_c_target()
+    assert limit is not None, "wirelimit.c did not compile"
+    bursty = fanout.start_feeder(burst=3)
+    try:
+        for t in (fanout.Target("relay", fanout.relay_command), fanout.joined(limit)):
+            p = measure(t, bursty, "ws", MIX, window=1.5)
+            check_figures(p)
+            assert p.result["delivered"] >= 0.999, (t.name, p.result["delivered"])
+    finally:
+        fanout.stop(bursty.proc)
+
+
 def test_command_line_writes_table_and_json(tmp_path: Path) -> None:
     out = tmp_path / "figures.json"
     res = subprocess.run(
