@@ -659,6 +659,50 @@ def prepare(clean_logs: bool = False) -> None:
             f.unlink()
 
 
+def fanout_send_costs(message: bytes, sockets: int, rounds: int) -> tuple[float, float]:
+    """The kernel's cost of one send per socket, as the relay's fan-out does it: to
+    ``sockets`` loopback connections, one ``send`` each of ``message``, then of two of
+    them joined; the readers are drained between rounds, untimed (thread CPU time of the
+    sender, median of the rounds, microseconds per send)."""
+    import statistics
+
+    lst = socket.socket()
+    lst.bind(("127.0.0.1", 0))
+    lst.listen(sockets)
+    pairs: list[tuple[socket.socket, socket.socket]] = []
+    try:
+        for _ in range(sockets):
+            tx = socket.create_connection(lst.getsockname())
+            rx, _ = lst.accept()
+            tx.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            tx.setblocking(False)
+            rx.setblocking(False)
+            pairs.append((tx, rx))
+
+        def drain() -> None:
+            for _, rx in pairs:
+                with contextlib.suppress(BlockingIOError):
+                    while rx.recv(1 << 20):
+                        pass
+
+        out = []
+        for data in (message, message * 2):
+            runs = []
+            for _ in range(rounds):
+                c0 = time.thread_time()
+                for tx, _ in pairs:
+                    tx.send(data)
+                runs.append((time.thread_time() - c0) / sockets * 1e6)
+                drain()
+            out.append(round(statistics.median(runs), 2))
+        return out[0], out[1]
+    finally:
+        lst.close()
+        for tx, rx in pairs:
+            tx.close()
+            rx.close()
+
+
 def relay_costs(quick: bool = False) -> list[dict[str, object]]:
     """What the relay's own per-frame and per-message work costs, in this process, with
     its own functions on the feeder's frames (median of repeats, microseconds): where the
@@ -793,9 +837,12 @@ def relay_costs(quick: bool = False) -> list[dict[str, object]]:
 
     rows.append({"work": "socket.send 9.5 KB to loopback (kernel, per message)",
                  "us": round(send_cost(), 2)})  # fmt: skip
-    # what Hub.batch saves: the frames of one read joined into one send
-    rows.append({"work": "socket.send 19 KB, two 9.5 KB frames joined (kernel, per call)",
-                 "us": round(send_cost(message * 2), 2)})  # fmt: skip
+    # what Hub.batch saves: the frames of one read joined into one send per socket
+    one, two = fanout_send_costs(message, 50 if quick else 200, 5 if quick else 20)
+    rows.append({"work": "send 9.5 KB once to each of many sockets (kernel, per send)",
+                 "us": one})  # fmt: skip
+    rows.append({"work": "send two 9.5 KB frames joined to each (kernel, per send)",
+                 "us": two})  # fmt: skip
     c_cost = send_all_cost()
     rows.append({"work": "relay._fanout.send_all 9.5 KB, 50 sockets a call (per message)",
                  "us": round(c_cost, 2) if c_cost is not None else "not built"})  # fmt: skip

@@ -2,7 +2,8 @@
 
 Synchronous and without asyncio (architecture.md principle 3): the source calls
 :meth:`Hub.publish` for every frame and the frame is written to every subscriber's
-transport before ``publish`` returns. Nothing here waits.
+transport before ``publish`` returns (inside :meth:`Hub.batch`, when the batch ends).
+Nothing here waits.
 
 The live path, per frame (performance.md, "Consequences for the design"):
 

@@ -405,8 +405,8 @@ def test_relay_costs_measure_one_send_and_two_frames_joined() -> None:
     """The costs table has the kernel's send of one frame and of two joined (what
     Hub.batch saves), each a positive time per call."""
     rows = {str(r["work"]): r["us"] for r in fanout.relay_costs(quick=True)}
-    one = rows["socket.send 9.5 KB to loopback (kernel, per message)"]
-    two = rows["socket.send 19 KB, two 9.5 KB frames joined (kernel, per call)"]
+    one = rows["send 9.5 KB once to each of many sockets (kernel, per send)"]
+    two = rows["send two 9.5 KB frames joined to each (kernel, per send)"]
     assert isinstance(one, float) and isinstance(two, float)
     assert 0 < one < 1e4 and 0 < two < 1e4
     assert any(k.startswith("render json (unity)") for k in rows)
