@@ -41,6 +41,13 @@ def stats(relay: FedHub, handle: Subscriber) -> tuple[int, int, int]:
     return int(s["sent"]), int(s["bytes"]), int(s["dropped"])  # type: ignore[call-overload]
 
 
+def blocked_for_a_read(relay: FedHub, sink: MemorySink, frames: int) -> None:
+    """``sink``'s transport is over its bound for one read of ``frames`` frames."""
+    sink.writable = False
+    relay.read(frames)
+    sink.writable = True
+
+
 @pytest.mark.parametrize("fmt", ["json", "msgpack"])
 def test_the_frames_of_one_read_go_out_in_one_write_each_its_own_message(fmt: str) -> None:
     relay = FedHub()
@@ -109,9 +116,7 @@ def test_a_latest_subscriber_that_cannot_take_the_write_is_told_all_it_missed() 
     h_fast = relay.hub.subscribe(relay.hub.parse("format=json"), fast)
     h_slow = relay.hub.subscribe(relay.hub.parse("format=json"), slow)
     relay.read(1)
-    slow.writable = False
-    relay.read(3)
-    slow.writable = True
+    blocked_for_a_read(relay, slow, 3)
     relay.read(1)
     assert [m["frame"] for m in frames_of(fast)] == [0, 1, 2, 3, 4]
     got = frames_of(slow)
@@ -129,9 +134,7 @@ def test_a_skipping_subscriber_that_recovers_in_a_read_gets_its_newest_frame() -
     relay.hub.subscribe(relay.hub.parse("format=json"), fast)
     h_slow = relay.hub.subscribe(relay.hub.parse("format=json"), slow)
     relay.read(1)
-    slow.writable = False
-    relay.read(3)
-    slow.writable = True
+    blocked_for_a_read(relay, slow, 3)
     relay.read(3)
     relay.read(2)
     got = frames_of(slow)
@@ -145,9 +148,7 @@ def test_a_sequential_subscriber_that_cannot_take_the_write_gets_every_frame_lat
     sink = MemorySink(formats.TCP)
     handle = relay.hub.subscribe(relay.hub.parse("format=json&policy=sequential"), sink)
     relay.read(1)
-    sink.writable = False
-    relay.read(3)
-    sink.writable = True
+    blocked_for_a_read(relay, sink, 3)
     relay.read(2)
     relay.read(1)
     got = frames_of(sink)
