@@ -9,11 +9,14 @@
 
 Frames are paced by absolute time: tick ``k`` is due at ``start + k / rate`` on the
 event loop's monotonic clock, so the rate does not drift; a tick that is late is sent at
-once (so after a short stall of a busy machine the count over a few seconds still
-matches the rate), and after a stall of more than :data:`MAX_LAG` (a suspended machine)
-the missed ticks are skipped and counted rather than sent in one burst. Each tick
+once, with every other tick due by then (up to :data:`JOIN_TICKS`, inside the sink's
+``batch()`` when it has one: the hub writes them joined), so after a short stall of a
+busy machine the count over a few seconds still matches the rate; after a stall of more
+than :data:`MAX_LAG` (a suspended machine) the missed ticks are skipped and counted
+rather than sent in one burst. Each tick
 publishes one frame per avatar (``Avatar00``, ``Avatar01``, ... with their own seeds
-and places on the walking circle), interleaved, all with frame index ``k``. The loop of
+and places on the walking circle), interleaved, all with frame index ``k``, and
+written together (``batch()``). The loop of
 frames is computed once (a worker thread runs ahead of the ticks) and reused lap after
 lap (see :class:`relay.motion.Performer`), so a frame costs a few microseconds. The
 source never ends by itself.
@@ -22,10 +25,12 @@ source never ends by itself.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import threading
 import time
 from collections.abc import Callable
+from contextlib import AbstractContextManager
 from urllib.parse import parse_qsl, urlsplit
 
 from relay.coords import Export
@@ -38,6 +43,9 @@ from relay.sources.base import IngestSink, Source, Wire
 DEFAULT_URL = "sim://?bones=59&rate=120&motion=walk&avatars=1"
 MAX_LAG = 2.0
 """Seconds behind schedule after which missed ticks are skipped."""
+JOIN_TICKS = 5
+"""Late ticks published together at most, to a sink with ``batch()`` (the hub writes
+them joined, one write per subscriber: the relay behind its source catches up)."""
 MAX_RATE = 1000.0
 MAX_AVATARS = 64
 OPTIONS = (
@@ -212,9 +220,11 @@ class SimSource(Source):
         loop = asyncio.get_running_loop()
         start = loop.time()
         k = 0
+        batch: Callable[[], AbstractContextManager[None]] | None = getattr(sink, "batch", None)
         while True:
             due = start + k / self.rate
             delay = due - loop.time()
+            ticks = 1
             if delay > 0:
                 await asyncio.sleep(delay)
             else:
@@ -223,17 +233,24 @@ class SimSource(Source):
                     self._skipped += skip
                     k += skip
                     continue
-                self._late += 1
                 await asyncio.sleep(0)
+                if batch is not None:  # every tick due by now, written together
+                    ticks = min(JOIN_TICKS, int((loop.time() - start) * self.rate) - k + 1)
+                    ticks = max(ticks, 1)
+                self._late += ticks
             began = time.perf_counter()
-            for performer in self.performers:
-                frame = performer.frame(k)
-                raw = encode(frame)
-                sink.publish(frame, raw, time.time(), self.wire)
-                self._frames += 1
+            # the frames of one go (avatars, late ticks) are written together
+            together = batch is not None and ticks * len(self.performers) > 1
+            with batch() if batch is not None and together else contextlib.nullcontext():
+                for _ in range(ticks):
+                    for performer in self.performers:
+                        frame = performer.frame(k)
+                        raw = encode(frame)
+                        sink.publish(frame, raw, time.time(), self.wire)
+                        self._frames += 1
+                    self._ticks += 1
+                    k += 1
             self._compute += time.perf_counter() - began
-            self._ticks += 1
-            k += 1
 
     def statistics(self) -> dict[str, object]:
         return {

@@ -4,18 +4,24 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import time
 
 import numpy as np
+import orjson
 import pytest
 
+from relay import formats
 from relay.coords import Export
+from relay.hub import Hub
 from relay.model import Frame, Tokens
 from relay.protocol.binary import BinaryDecoder, encode_frame
 from relay.protocol.events import FrameReceived
 from relay.protocol.text import TextDecoder, encode_text
+from relay.ring import Ring
 from relay.sources.base import SourceState
 from relay.sources.factory import source_from_url
 from relay.sources.sim import SimSource
+from tests.hub.frames import MemorySink
 
 
 class Sink:
@@ -142,3 +148,66 @@ def test_bad_urls_are_refused() -> None:
         SimSource("sim://somewhere/else?bones=59")
     with pytest.raises(ValueError, match="skeleton"):
         SimSource("sim://?bones=59", skeleton="axis-studio")
+
+
+class SlowSink(MemorySink):
+    """A TCP subscriber whose every write takes ``delay`` seconds of the event loop (a
+    fan-out slower than the source's rate)."""
+
+    def __init__(self, delay: float) -> None:
+        super().__init__(formats.TCP)
+        self.delay = delay
+
+    def write(self, data: bytes) -> None:
+        time.sleep(self.delay)
+        super().write(data)
+
+
+def frame_lines(sink: MemorySink) -> list[list[dict[str, object]]]:
+    """Per write, the frame messages in it (JSON lines)."""
+    writes = []
+    for chunk in sink.chunks:
+        messages = [orjson.loads(line) for line in chunk.split(b"\n")[:-1]]
+        frames = [m for m in messages if m["type"] == "frame"]
+        if frames:
+            writes.append(frames)
+    return writes
+
+
+async def run_into_hub(source: SimSource, sink: MemorySink, seconds: float) -> Hub:
+    hub = Hub(Ring(max_frames=1024), clock=time.time)
+    hub.subscribe(hub.parse("format=json&fields=position"), sink)
+    task = asyncio.create_task(source.run(hub))
+    await asyncio.sleep(seconds)
+    task.cancel()
+    with contextlib.suppress(asyncio.CancelledError):
+        await task
+    return hub
+
+
+async def test_late_ticks_go_out_together_and_every_frame_arrives() -> None:
+    """Each write takes 12 ms where the interval is 8.3: one write per tick would fall
+    further behind every second (at most 83 frames/s). The ticks due by then go out in
+    one write, each frame still a message of its own, none missing."""
+    source = SimSource("sim://?bones=21&rate=120")
+    sink = SlowSink(0.012)
+    hub = await run_into_hub(source, sink, 1.5)
+    writes = frame_lines(sink)
+    indices = [int(m["frame"]) for w in writes for m in w]  # type: ignore[call-overload]
+    assert indices == list(range(len(indices)))  # every tick, in order, once
+    assert len(indices) >= 140  # about 180 at 120 Hz; at most 125 without joining
+    assert hub.batched_writes > 0
+    assert max(len(w) for w in writes) > 1
+    stats = source.statistics()
+    assert int(stats["late_ticks"]) > 0 and stats["skipped_ticks"] == 0  # type: ignore[call-overload]
+
+
+async def test_the_avatars_of_one_tick_go_out_in_one_write() -> None:
+    source = SimSource("sim://?bones=21&rate=120&avatars=2")
+    sink = MemorySink(formats.TCP)
+    await run_into_hub(source, sink, 0.5)
+    writes = frame_lines(sink)
+    assert len(writes) >= 40
+    for w in writes:  # one or more whole ticks: avatar 0 then 1, the same frame index
+        assert [m["avatar"] for m in w] == [0, 1] * (len(w) // 2)
+        assert [m["frame"] for m in w[::2]] == [m["frame"] for m in w[1::2]]
