@@ -782,12 +782,12 @@ def relay_costs(quick: bool = False) -> list[dict[str, object]]:
     th = threading.Thread(target=drain, daemon=True)
     th.start()
 
-    def send_cost(data: bytes = message) -> float:
+    def send_cost() -> float:
         best = float("inf")
         for _ in range(5):
             c0 = time.thread_time()
             for _ in range(n):
-                tx.sendall(data)
+                tx.sendall(message)
             best = min(best, (time.thread_time() - c0) / n * 1e6)
             time.sleep(0.02)
         return best

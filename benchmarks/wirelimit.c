@@ -76,6 +76,13 @@ static void send_to_clients(unsigned char *m[NFMT][2], size_t ml[NFMT][2]) {
     }
 }
 
+/* Joined mode: the frames gathered so far, written as one, and the buffers emptied. */
+static void flush_joined(unsigned char *m[NFMT][2], size_t ml[NFMT][2], int *joined) {
+    send_to_clients(m, ml);
+    *joined = 0;
+    memset(ml, 0, sizeof(size_t) * NFMT * 2);
+}
+
 /* ---- SHA-1 and base64 for the handshake ---- */
 static uint32_t rol(uint32_t x, int n) { return (x << n) | (x >> (32 - n)); }
 static void sha1(const unsigned char *msg, size_t len, unsigned char out[20]) {
@@ -351,17 +358,9 @@ int main(int argc, char **argv) {
                             memcpy(jmsg[f][w] + jlen[f][w], msg[f][w], mlen[f][w]);
                             jlen[f][w] += mlen[f][w];
                         }
-                    if (++joined == JOIN_MAX) {
-                        send_to_clients(jmsg, jlen);
-                        joined = 0;
-                        memset(jlen, 0, sizeof jlen);
-                    }
+                    if (++joined == JOIN_MAX) flush_joined(jmsg, jlen, &joined);
                 }
-                if (joined) { /* the read is done: its frames, joined */
-                    send_to_clients(jmsg, jlen);
-                    joined = 0;
-                    memset(jlen, 0, sizeof jlen);
-                }
+                if (joined) flush_joined(jmsg, jlen, &joined); /* the read is done */
             } else {
                 client_t *k = &cl[fd];
                 if (!k->used) continue;

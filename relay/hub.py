@@ -874,27 +874,27 @@ class Hub:
                 logger.exception("rendering %s for subscribers failed", group.fmt)
             return
         cum = group.gate.cum
+        cum0 = cum - 1 - shed  # what the up-to-date subscribers had before this frame
         if self._holding and group.framing.joins:
             held = group.held
             if held is None:
-                held = group.held = _Held(cum0=cum - 1 - shed)
+                held = group.held = _Held(cum0=cum0)
                 self._held.append(group)
             held.cum = cum
             held.shed += shed
             held.entries.append(entry)
             held.parts.append(data)
             return
-        self._write(group, (entry,), data, shed=shed, cum0=cum - 1 - shed, cum=cum)
+        self._write(group, (entry,), data, shed=shed, cum0=cum0, cum=cum)
 
     def _release(self, group: _Group) -> None:
         """Write the frames :meth:`batch` held for ``group``, as one."""
         held, group.held = group.held, None
         if held is None or group.key not in self._groups:
             return
-        parts = held.parts
-        if len(parts) > 1:
+        if len(held.parts) > 1:
             self.batched_writes += 1
-        data = parts[0] if len(parts) == 1 else b"".join(parts)
+        data = b"".join(held.parts)  # one part: that very object
         self._write(group, held.entries, data, shed=held.shed, cum0=held.cum0, cum=held.cum)
 
     def _write(

@@ -9,6 +9,8 @@ subscribers.
 from __future__ import annotations
 
 import abc
+from collections.abc import Callable
+from contextlib import AbstractContextManager
 from enum import StrEnum
 from typing import Literal, Protocol
 
@@ -48,15 +50,21 @@ class IngestSink(Protocol):
         (only to a sink with ``sheds_superseded``): a newer frame of the same avatar came
         in the same read, so this one need not be sent to up-to-date subscribers."""
 
-    # Optional: ``batch()``, a context manager: frames published inside it are written
-    # together when it ends (the hub's Hub.batch; StreamFeeder uses it for a read that
-    # holds several frames).
-
     def set_source_state(self, state: SourceState, detail: str = "") -> None:
         """The source connected, lost its input, is reconnecting, or ended."""
 
     def bytes_discarded(self, count: int, reason: str) -> None:
         """The decoder threw away a bad run of bytes."""
+
+
+Batch = Callable[[], AbstractContextManager[None]]
+
+
+def batch_of(sink: IngestSink) -> Batch | None:
+    """The sink's optional ``batch()``: a context manager whose frames are written
+    together when it ends (``Hub.batch``); None for a sink without one. Sources use it
+    for frames that come together (a read of several, the avatars of a tick)."""
+    return getattr(sink, "batch", None)
 
 
 class Source(abc.ABC):

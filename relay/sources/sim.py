@@ -13,13 +13,12 @@ once, with every other tick due by then (up to :data:`JOIN_TICKS`, inside the si
 ``batch()`` when it has one: the hub writes them joined), so after a short stall of a
 busy machine the count over a few seconds still matches the rate; after a stall of more
 than :data:`MAX_LAG` (a suspended machine) the missed ticks are skipped and counted
-rather than sent in one burst. Each tick
-publishes one frame per avatar (``Avatar00``, ``Avatar01``, ... with their own seeds
-and places on the walking circle), interleaved, all with frame index ``k``, and
-written together (``batch()``). The loop of
-frames is computed once (a worker thread runs ahead of the ticks) and reused lap after
-lap (see :class:`relay.motion.Performer`), so a frame costs a few microseconds. The
-source never ends by itself.
+rather than sent in one burst. Each tick publishes one frame per avatar (``Avatar00``,
+``Avatar01``, ... with their own seeds and places on the walking circle), interleaved,
+all with frame index ``k``, and written together (``batch()``). The loop of frames is
+computed once (a worker thread runs ahead of the ticks) and reused lap after lap (see
+:class:`relay.motion.Performer`), so a frame costs a few microseconds. The source never
+ends by itself.
 """
 
 from __future__ import annotations
@@ -30,7 +29,6 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from contextlib import AbstractContextManager
 from urllib.parse import parse_qsl, urlsplit
 
 from relay.coords import Export
@@ -38,7 +36,7 @@ from relay.model import ContactPlacement, Frame, Tokens
 from relay.motion import MOTIONS, Performer
 from relay.protocol.binary import encode_frame
 from relay.skeleton import SkeletonVariant
-from relay.sources.base import IngestSink, Source, Wire
+from relay.sources.base import IngestSink, Source, Wire, batch_of
 
 DEFAULT_URL = "sim://?bones=59&rate=120&motion=walk&avatars=1"
 MAX_LAG = 2.0
@@ -220,7 +218,7 @@ class SimSource(Source):
         loop = asyncio.get_running_loop()
         start = loop.time()
         k = 0
-        batch: Callable[[], AbstractContextManager[None]] | None = getattr(sink, "batch", None)
+        batch = batch_of(sink)
         while True:
             due = start + k / self.rate
             delay = due - loop.time()
@@ -234,13 +232,13 @@ class SimSource(Source):
                     k += skip
                     continue
                 await asyncio.sleep(0)
-                if batch is not None:  # every tick due by now, written together
-                    ticks = min(JOIN_TICKS, int((loop.time() - start) * self.rate) - k + 1)
-                    ticks = max(ticks, 1)
+                if batch is not None:  # every tick due by now (at least this one), together
+                    due_now = int((loop.time() - start) * self.rate) - k + 1
+                    ticks = max(1, min(JOIN_TICKS, due_now))
                 self._late += ticks
             began = time.perf_counter()
             # the frames of one go (avatars, late ticks) are written together
-            together = batch is not None and ticks * len(self.performers) > 1
+            together = ticks * len(self.performers) > 1
             with batch() if batch is not None and together else contextlib.nullcontext():
                 for _ in range(ticks):
                     for performer in self.performers:

@@ -24,7 +24,6 @@ import logging
 import random
 import time
 from collections.abc import Callable
-from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol
 
@@ -35,7 +34,7 @@ from relay.protocol.binary import BinaryDecoder
 from relay.protocol.events import BytesDiscarded, Event, FrameReceived, HeaderReceived
 from relay.protocol.text import TextDecoder
 from relay.skeleton import SkeletonVariant
-from relay.sources.base import IngestSink, Source, Wire
+from relay.sources.base import IngestSink, Source, Wire, batch_of
 
 log = logging.getLogger(__name__)
 
@@ -128,9 +127,7 @@ class StreamFeeder:
         self.counters = counters
         self.listener = listener
         self._sheds = bool(getattr(sink, "sheds_superseded", False))
-        self._batch: Callable[[], AbstractContextManager[None]] | None = getattr(
-            sink, "batch", None
-        )
+        self._batch = batch_of(sink)
         self.frames = 0
         """Frames this stream delivered (a connection that delivered frames resets the
         backoff)."""
@@ -171,7 +168,8 @@ class StreamFeeder:
         events = self.decoder.events_received()
         if len(events) > 1 and self._batch is not None:
             # Several frames in one read: the relay is behind its source, so they go out
-            # together, one write per subscriber (Hub.batch)
+            # together, one write per subscriber (Hub.batch; a read of one frame and a
+            # discarded run holds just that frame, written as it is)
             with self._batch():
                 self._publish(events, t)
         else:
