@@ -356,6 +356,7 @@ def resolve_args(args: argparse.Namespace) -> tuple[Settings, ServeSettings]:
 def startup_summary(relay: RunningRelay, config: Settings | None = None) -> str:
     """The one INFO line at start: version, source, listeners, security, limits."""
     from relay import __version__
+    from relay.fanout import BACKEND as FANOUT_BACKEND
     from relay.fanout import MODE as FANOUT_MODE
 
     policy = relay.ws.policy
@@ -371,7 +372,7 @@ def startup_summary(relay: RunningRelay, config: Settings | None = None) -> str:
         f"limits {policy.max_connections} connections, "
         f"{policy.max_connections_per_address} per address",
         f"grace {relay.settings.grace_period:g} s",
-        f"fan-out {FANOUT_MODE}",
+        f"fan-out {FANOUT_MODE}" + (f" ({FANOUT_BACKEND})" if FANOUT_MODE == "C" else ""),
     ]
     if config is not None:
         parts.append(f"log {config.logging.level}/{config.logging.format}")

@@ -51,6 +51,7 @@ from relay import __version__, formats
 from relay.coords import Contract, Converted, Converter, Export, describe
 from relay.fanout import MODE as FANOUT_MODE
 from relay.fanout import DirectPath, SendAll, send_all
+from relay.fanout import backend as fanout_backend
 from relay.model import Frame
 from relay.ring import Entry, Ring, matches_avatar
 from relay.skeleton import Skeleton, SkeletonVariant, get_skeleton
@@ -1265,6 +1266,7 @@ class Hub:
             "frames_shed": self.frames_shed,
             "fanout": {
                 "mode": FANOUT_MODE,
+                "backend": fanout_backend(),
                 "direct_writes": self.direct_writes,
                 "handoffs": self.handoffs,
                 "batched_writes": self.batched_writes,

@@ -23,6 +23,24 @@ send_all: Callable[..., list[tuple[int, int]]] = _built  # type: ignore[assignme
 needs_module = pytest.mark.skipif(_built is None, reason="relay._fanout is not built here")
 
 
+@pytest.fixture(params=["io_uring", "send"], autouse=True)
+def backend(request: pytest.FixtureRequest) -> Iterator[str]:
+    """Every test of send_all runs with each way it passes sends to the kernel."""
+    if _built is None:
+        yield str(request.param)
+        return
+    from relay import _fanout
+
+    before = _fanout.backend()
+    try:
+        _fanout.set_backend(request.param)
+    except OSError as exc:
+        pytest.skip(f"io_uring is not available here: {exc}")
+    assert _fanout.backend() == request.param
+    yield str(request.param)
+    _fanout.set_backend(before)
+
+
 @pytest.fixture
 def pairs() -> Iterator[list[tuple[socket.socket, socket.socket]]]:
     made: list[tuple[socket.socket, socket.socket]] = []
@@ -165,3 +183,138 @@ def test_ci_builds_the_module() -> None:
     if os.environ.get("RELAY_REQUIRE_C_FANOUT") != "1":
         pytest.skip("RELAY_REQUIRE_C_FANOUT is not set")
     assert relay.fanout.MODE == "C"
+
+
+@needs_module
+def test_more_sockets_than_one_batch_each_get_every_frame_in_order() -> None:
+    """600 sockets: more than one io_uring batch (256) per call; each socket gets the
+    frames of three calls whole and in order."""
+    made = [socket.socketpair() for _ in range(600)]
+    try:
+        for a, b in made:
+            a.setblocking(False)
+            b.settimeout(5)
+        fds = [a.fileno() for a, _ in made]
+        frames = [os.urandom(1000 + 7 * k) for k in range(3)]
+        for frame in frames:
+            assert send_all(fds, frame) == []
+        expected = b"".join(frames)
+        for _, b in made:
+            assert _recv_exactly(b, len(expected)) == expected
+    finally:
+        for a, b in made:
+            a.close()
+            b.close()
+
+
+@needs_module
+def test_threads_calling_at_once_each_deliver_whole_frames() -> None:
+    """The GIL is released during the sends: two threads may call at once (one of them
+    then sends without the ring); every frame of each still arrives whole and in order."""
+    import threading
+
+    groups = [[socket.socketpair() for _ in range(8)] for _ in range(2)]
+    frames = [os.urandom(512) for _ in range(200)]
+    errors: list[BaseException] = []
+
+    def writer(group: list[tuple[socket.socket, socket.socket]]) -> None:
+        try:
+            fds = [a.fileno() for a, _ in group]
+            for frame in frames:
+                assert send_all(fds, frame) == []
+        except BaseException as exc:  # reported below, in the test's thread
+            errors.append(exc)
+
+    try:
+        for group in groups:
+            for a, b in group:
+                a.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
+                a.setblocking(False)
+                b.settimeout(5)
+        threads = [threading.Thread(target=writer, args=(g,)) for g in groups]
+        for t in threads:
+            t.start()
+        expected = b"".join(frames)
+        for group in groups:
+            for _, b in group:
+                assert _recv_exactly(b, len(expected)) == expected
+        for t in threads:
+            t.join(10)
+        assert not errors
+    finally:
+        for group in groups:
+            for a, b in group:
+                a.close()
+                b.close()
+
+
+FORK_SCRIPT = """
+import os, socket, sys
+from relay import _fanout
+_fanout.set_backend(sys.argv[1])
+from relay._fanout import send_all
+pairs = [socket.socketpair() for _ in range(4)]
+fds = [a.fileno() for a, _ in pairs]
+assert send_all(fds, b"parent-1") == []  # the parent's ring is open now
+pid = os.fork()
+if pid == 0:
+    code = 0 if send_all(fds, b"child") == [] else 3
+    os._exit(code)
+assert os.waitpid(pid, 0)[1] == 0
+assert send_all(fds, b"parent-2") == []
+for _, b in pairs:
+    b.settimeout(5)
+    got = b""
+    while len(got) < len(b"parent-1childparent-2"):
+        got += b.recv(100)
+    assert got == b"parent-1childparent-2", got
+print("ok", _fanout.backend())
+"""
+
+
+@needs_module
+def test_a_forked_child_writes_with_its_own_ring_and_the_parents_still_works(
+    backend: str,
+) -> None:
+    done = subprocess.run(
+        [sys.executable, "-c", FORK_SCRIPT, backend],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["ok", backend]
+
+
+@needs_module
+@pytest.mark.parametrize(
+    ("name", "error"), [("epoll", ValueError), (5, TypeError), (None, TypeError)]
+)
+def test_an_unknown_backend_is_refused_and_the_current_one_stays(
+    name: object, error: type, backend: str
+) -> None:
+    from relay import _fanout
+
+    with pytest.raises(error):
+        _fanout.set_backend(name)  # type: ignore[arg-type]
+    assert _fanout.backend() == backend
+
+
+@needs_module
+def test_the_uring_switch_chooses_send_and_the_default_says_which() -> None:
+    code = "import relay.fanout as f, relay._fanout as m; print(f.BACKEND, '|', m.backend())"
+    env = {**os.environ, relay.fanout.URING_SWITCH: "0"}
+    off = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=False
+    )
+    assert off.stdout.split("|") == [f"send ({relay.fanout.URING_SWITCH}=0) ", " send\n"]
+    del env[relay.fanout.URING_SWITCH]
+    on = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=False
+    )
+    told, actual = (part.strip() for part in on.stdout.split("|"))
+    # io_uring where the kernel allows it; otherwise send, with the reason
+    assert told == actual == "io_uring" or (
+        actual == "send" and told.startswith("send (io_uring unavailable: ")
+    )

@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import itertools
 import socket
+from collections.abc import Iterator
 
 import numpy as np
 import orjson
@@ -18,6 +19,25 @@ from relay.protocol.binary import BinaryDecoder, FrameReceived
 from tests.publish.helpers import http_get, running_relay, until
 
 
+@pytest.fixture(params=["io_uring", "send"], autouse=True)
+def kernel_backend(request: pytest.FixtureRequest, write_path: str) -> Iterator[str]:
+    """The C fan-out's tests run with each way it passes its sends to the kernel."""
+    if write_path != "c-fanout":
+        if request.param != "io_uring":
+            pytest.skip("the Python write path has no kernel backend to choose")
+        yield str(request.param)
+        return
+    from relay import _fanout
+
+    before = _fanout.backend()
+    try:
+        _fanout.set_backend(request.param)
+    except OSError as exc:
+        pytest.skip(f"io_uring is not available here: {exc}")
+    yield str(request.param)
+    _fanout.set_backend(before)
+
+
 def _slow_socket(rcvbuf: int = 4096) -> socket.socket:
     sock = socket.socket()
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
@@ -27,7 +47,7 @@ def _slow_socket(rcvbuf: int = 4096) -> socket.socket:
 
 @pytest.mark.parametrize("burst", [1, 3], ids=["frame-per-read", "3-per-read"])
 async def test_partial_writes_over_websocket_leave_every_frame_whole(
-    write_path: str, burst: int
+    write_path: str, kernel_backend: str, burst: int
 ) -> None:
     """A slow reader behind a small send buffer: its socket takes parts of frames (or of
     the frames of one read, written together); the rest goes through the transport. Every
@@ -65,6 +85,7 @@ async def test_partial_writes_over_websocket_leave_every_frame_whole(
             assert data == sent[(0, indices[-1])][1]  # whole, and the source's own bytes
         assert indices == sorted(set(indices))  # in order, never twice
     assert status["fanout"]["mode"] == FANOUT_MODE
+    assert status["fanout"]["backend"] == (kernel_backend if write_path == "c-fanout" else "none")
     assert (relay.hub.batched_writes > 0) == (burst > 1)
     if write_path == "c-fanout":
         assert relay.hub.direct_writes > 0
