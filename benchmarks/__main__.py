@@ -38,6 +38,7 @@ from benchmarks.fanout import (
     Point,
     Target,
 )
+from relay.fanout import URING_SWITCH
 
 MICRO = ("bench_codec", "bench_coords")
 
@@ -384,7 +385,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     ap.add_argument(
         "--targets",
-        default="relay,wirelimit-c,wirelimit-c-joined,wirelimit-py,naive",
+        default="relay,relay-send,wirelimit-c,wirelimit-c-joined,wirelimit-py,naive",
         help="comma-separated targets (default: all)",
     )
     ap.add_argument("--ns", help="comma-separated N to escalate through (default 10..2000)")
@@ -458,6 +459,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     why = fanout.relay_available()
     if why is None:
         targets["relay"] = Target("relay", fanout.relay_command)
+        # information: the relay with a send() per socket instead of its io_uring batches
+        targets["relay-send"] = Target("relay-send", fanout.relay_command, env={URING_SWITCH: "0"})
     else:
         notes.append(f"relay: not measured: {why}")
     c = fanout.wirelimit_c_target()
@@ -525,7 +528,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                 "ws-mix12",
                 "ws",
                 mix,
-                ("relay", "wirelimit-c", "wirelimit-c-joined", "wirelimit-py", "naive"),
+                (
+                    "relay",
+                    "relay-send",
+                    "wirelimit-c",
+                    "wirelimit-c-joined",
+                    "wirelimit-py",
+                    "naive",
+                ),
             ),
             ("ws-identical", "ws", IDENTICAL, ("relay", "wirelimit-c", "wirelimit-py")),
             ("tcp-identical", "tcp", TCP_IDENTICAL, ("relay", "wirelimit-c", "wirelimit-py")),
