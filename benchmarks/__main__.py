@@ -570,13 +570,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         if enabled("slow-subscriber") and "relay" in targets:
             n = 10 if quick else 500
             print("slow-subscriber", file=sys.stderr, flush=True)
-            # without and with the stuck one, taking turns; each the median of the repeats
+            # without and with the stuck one, taking turns; each the median of the turns
+            # (at least 5: a 1 ms target on a shared 2-core machine needs them)
+            turns = repeats if quick else max(repeats, 5)
             tries: dict[int, list[Point]] = {0: [], 1: []}
-            for k in range(repeats):
+            for k in range(turns):
                 for stuck in (0, 1):
                     p = Point("slow-subscriber", "relay", "ws", mix, n, stuck=stuck)
                     fanout.measure(targets["relay"], feeder, p, warmup=warmup, window=window)
-                    fanout.log(f"    stuck={stuck} ({k + 1}/{repeats}) -> {fanout.short(p)}")
+                    fanout.log(f"    stuck={stuck} ({k + 1}/{turns}) -> {fanout.short(p)}")
                     tries[stuck].append(p)
             points += [fanout.median_run(tries[0]), fanout.median_run(tries[1])]
 
