@@ -4,4 +4,8 @@ the install still succeeds and the relay uses its pure-Python write path."""
 
 from setuptools import Extension, setup
 
-setup(ext_modules=[Extension("relay._fanout", ["relay/_fanout.c"], optional=True)])
+setup(
+    ext_modules=[
+        Extension("relay._fanout", ["relay/_fanout.c"], depends=["relay/_uring.h"], optional=True)
+    ]
+)

@@ -7,6 +7,10 @@
  * socket buffer is full (EAGAIN) misses the frame; a partial write is finished via EPOLLOUT
  * before that connection gets another frame.
  *
+ * With WIRELIMIT_URING=1 in the environment, the sends of a frame go to the kernel as
+ * io_uring batches (relay/_uring.h, the code the relay's C fan-out uses; information:
+ * the wire limit of a sender with one system call per 256 sockets instead of one each).
+ *
  * With WIRELIMIT_JOIN=1 in the environment, the frames of one read (every frame the
  * feeder's socket holds when it is read, up to JOIN_MAX) are written joined, one send per
  * connection, as the relay's Hub.batch does: the limit of a sender that joins them.
@@ -33,6 +37,8 @@
 #include <sys/time.h>
 #include <unistd.h>
 
+#include "../relay/_uring.h"
+
 #define FRAME_BYTES (64 + 4 * 946)
 #define MAXFD 65536
 enum { F_JSON, F_MSGPACK, F_BINARY, NFMT };
@@ -53,16 +59,46 @@ static int epfd, maxfd;
 
 #define JOIN_MAX 16
 
+static int use_uring;
+static int to_fd[MAXFD];
+static const char *to_buf[MAXFD];
+static size_t to_len[MAXFD];
+static ssize_t took[MAXFD];
+
 /* The same bytes to every live connection, per format and framing (0 = TCP, 1 = WS). */
 static void send_to_clients(unsigned char *m[NFMT][2], size_t ml[NFMT][2]) {
+    ssize_t n = 0;
     for (int c = 0; c <= maxfd; c++) {
         client_t *k = &cl[c];
         if (!k->live || k->pend_len) continue;
-        unsigned char *b = m[k->fmt][k->ws];
-        size_t len = ml[k->fmt][k->ws];
-        ssize_t w = send(c, b, len, MSG_NOSIGNAL);
+        to_fd[n] = c;
+        to_buf[n] = (const char *)m[k->fmt][k->ws];
+        to_len[n] = ml[k->fmt][k->ws];
+        n++;
+    }
+    ssize_t from = 0;
+#ifdef HAVE_URING
+    if (use_uring) {
+        int broke = 0;
+        from = uring_send(to_fd, n, to_buf, to_len, NULL, 0, took, &broke);
+        if (broke) {
+            fprintf(stderr, "wirelimit-c: io_uring failed; send() from now on\n");
+            use_uring = 0;
+        }
+    }
+#endif
+    for (ssize_t i = from; i < n; i++) {
+        ssize_t w = send(to_fd[i], to_buf[i], to_len[i], MSG_NOSIGNAL);
+        took[i] = w < 0 ? -(ssize_t)errno : w;
+    }
+    for (ssize_t i = 0; i < n; i++) {
+        int c = to_fd[i];
+        client_t *k = &cl[c];
+        const unsigned char *b = (const unsigned char *)to_buf[i];
+        size_t len = to_len[i];
+        ssize_t w = took[i];
         if (w < 0) {
-            if (errno != EAGAIN && errno != EWOULDBLOCK) drop_client(c);
+            if (w != -EAGAIN && w != -EWOULDBLOCK) drop_client(c);
             continue; /* missed this frame (these frames, joined) */
         }
         if ((size_t)w < len) {
@@ -281,6 +317,20 @@ int main(int argc, char **argv) {
     size_t mlen[NFMT][2];
     for (int f = 0; f < NFMT; f++)
         for (int w = 0; w < 2; w++) msg[f][w] = malloc(tlen[f] + 16);
+    const char *uring_env = getenv("WIRELIMIT_URING");
+    if (uring_env != NULL && strcmp(uring_env, "1") == 0) {
+#ifdef HAVE_URING
+        int err = uring_open();
+        if (err) {
+            fprintf(stderr, "wirelimit-c: no io_uring here: %s\n", strerror(err));
+            return 2;
+        }
+        use_uring = 1;
+#else
+        fprintf(stderr, "wirelimit-c: built without io_uring\n");
+        return 2;
+#endif
+    }
     const char *join_env = getenv("WIRELIMIT_JOIN");
     int join = join_env != NULL && strcmp(join_env, "1") == 0;
     /* joined mode: the messages of the frames read so far, back to back */

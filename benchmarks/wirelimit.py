@@ -257,7 +257,10 @@ def build_c(out_dir: Path, name: str = "wirelimit", libs: tuple[str, ...] = ()) 
     src = Path(__file__).with_name(f"{name}.c")
     out_dir.mkdir(parents=True, exist_ok=True)
     exe = out_dir / f"{name}-c"
-    if exe.exists() and exe.stat().st_mtime >= src.stat().st_mtime:
+    # its sources: the program and the headers of this tree it includes
+    header = Path(__file__).resolve().parent.parent / "relay" / "_uring.h"
+    sources = [src, *([header] if header.exists() else [])]
+    if exe.exists() and all(exe.stat().st_mtime >= p.stat().st_mtime for p in sources):
         return exe
     # Compiled aside and renamed: a concurrent run never executes a half-written binary.
     tmp = out_dir / f".{name}-c.{os.getpid()}"
