@@ -115,10 +115,10 @@ def print_points(points: Sequence[Point]) -> None:
     print("\n## Fan-out at 120 Hz, 59-bone frames\n")
     print(
         "| scenario | target | N | p50 ms | p99 ms | p99.9 ms | delivered | dropped in-band "
-        "| target CPU % | us/msg | of it kernel | VmHWM MB | loadgen CPU % | bytes/msg "
-        "| frames/s | ok |"
+        "| target CPU % | us/msg | of it kernel | machine us/msg | VmHWM MB | loadgen CPU % "
+        "| bytes/msg | frames/s | ok |"
     )
-    print("|---" * 16 + "|")
+    print("|---" * 17 + "|")
     for p in points:
         r = p.result
         if "error" in r:
@@ -134,7 +134,7 @@ def print_points(points: Sequence[Point]) -> None:
             f"{fmt(100 * delivered if delivered is not None else None, 2)}% | "
             f"{r.get('dropped_in_band')} | {fmt(r.get('target_cpu_pct'), 1)} | "
             f"{fmt(r.get('target_us_per_msg'))} | {fmt(r.get('target_sys_us_per_msg'))} | "
-            f"{fmt(r.get('vmhwm_mb'), 1)} | "
+            f"{fmt(r.get('machine_us_per_msg'))} | {fmt(r.get('vmhwm_mb'), 1)} | "
             f"{fmt(r.get('loadgen_cpu_pct'), 1)} | {mean_b} | {fmt(r.get('source_hz'), 1)} | "
             f"{'yes' if p.ok else 'no'} |"
         )
@@ -251,6 +251,14 @@ def summarize(points: Sequence[Point], extra: dict[str, Any]) -> dict[str, Any]:
                     f"= {ratio:.2f}x",
                     ratio <= 1.5,
                 )
+                mr, ml = p.result.get("machine_us_per_msg"), q.result.get("machine_us_per_msg")
+                if mr and ml:
+                    add(
+                        f"{sc}: the whole machine's CPU per message, relay vs limit "
+                        f"(N={n}; information: load generator, feeder and softirq included)",
+                        f"{mr} vs {ml} us = {mr / ml:.2f}x",
+                        None,
+                    )
             if len(common) >= 2:
                 (n1, p1, q1), (n2, p2, q2) = sorted(common, key=lambda c: c[0])[-2:]
                 sr, sl = slope(p1, p2), slope(q1, q2)
@@ -385,7 +393,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     ap.add_argument(
         "--targets",
-        default="relay,relay-send,wirelimit-c,wirelimit-c-joined,wirelimit-py,naive",
+        default="relay,relay-send,wirelimit-c,wirelimit-c-joined,wirelimit-c-uring,wirelimit-py,"
+        "naive",
         help="comma-separated targets (default: all)",
     )
     ap.add_argument("--ns", help="comma-separated N to escalate through (default 10..2000)")
@@ -467,6 +476,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if c is not None:
         targets["wirelimit-c"] = c
         targets["wirelimit-c-joined"] = fanout.joined(c)
+        targets["wirelimit-c-uring"] = fanout.uring(c)
     else:
         notes.append("wirelimit-c: not measured: no C compiler (cc) or it did not compile")
     targets["wirelimit-py"] = Target("wirelimit-py", fanout.wirelimit_py_command)
@@ -533,6 +543,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     "relay-send",
                     "wirelimit-c",
                     "wirelimit-c-joined",
+                    "wirelimit-c-uring",
                     "wirelimit-py",
                     "naive",
                 ),

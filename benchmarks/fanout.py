@@ -87,6 +87,18 @@ def cpu_times(pid: int) -> tuple[float, float]:
     return int(fields[11]) / CLK_TCK, int(fields[12]) / CLK_TCK
 
 
+def machine_times() -> tuple[float, float]:
+    """The whole machine's busy CPU time and its softirq share, in seconds, from
+    ``/proc/stat`` (user, nice, system, irq and softirq of every CPU; idle, iowait and
+    steal left out). The kernel charges softirq work (on loopback: the receiving side's
+    TCP processing) to no process, so this is what a point costs everyone."""
+    with open("/proc/stat") as f:
+        fields = f.readline().split()
+    assert fields[0] == "cpu"
+    user, nice, system, _idle, _iowait, irq, softirq = (int(v) for v in fields[1:8])
+    return (user + nice + system + irq + softirq) / CLK_TCK, softirq / CLK_TCK
+
+
 def status_kb(pid: int, key: str) -> int | None:
     try:
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
@@ -214,6 +226,12 @@ def wirelimit_c_target() -> Target | None:
 def joined(limit: Target) -> Target:
     """``limit`` (the C wire limit) writing the frames of one read joined."""
     return Target(f"{limit.name}-joined", limit.command, limit.transports, {"WIRELIMIT_JOIN": "1"})
+
+
+def uring(limit: Target) -> Target:
+    """``limit`` (the C wire limit) passing its sends to the kernel as io_uring batches,
+    with the relay's own code for it (``relay/_uring.h``)."""
+    return Target(f"{limit.name}-uring", limit.command, limit.transports, {"WIRELIMIT_URING": "1"})
 
 
 @dataclass
@@ -426,6 +444,12 @@ def measure(
         lg = result.get("loadgen_cpu_s") or 0.0
         result["loadgen_cpu_pct"] = round(100 * lg / window, 1)
         result["loadgen_us_per_msg"] = round(1e6 * lg / msgs, 2) if msgs else None
+    machine = result.get("machine_cpu_s")
+    if machine is not None and msgs:
+        # everything the point cost the machine: target, load generator, feeder, the
+        # kernel's softirq work charged to no process, and anything else running
+        result["machine_us_per_msg"] = round(1e6 * machine / msgs, 2)
+        result["softirq_us_per_msg"] = round(1e6 * result["softirq_s"] / msgs, 2)
     point.result = result
     return result
 
@@ -434,7 +458,7 @@ def run_loadgen(
     cmd: Sequence[str], target_pid: int, timeout: float, rss_every: float
 ) -> dict[str, Any]:
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True)
-    lines: queue.Queue[tuple[str, tuple[float, float] | None]] = queue.Queue()
+    lines: queue.Queue[tuple[str, tuple[float, float] | None, tuple[float, float]]] = queue.Queue()
     marks: dict[str, tuple[float, float]] = {}
     unknown = (float("nan"), float("nan"))  # the target's CPU could not be read
     t0 = 0.0
@@ -443,13 +467,15 @@ def run_loadgen(
         assert proc.stdout is not None
         for line in proc.stdout:
             cpu = None
+            machine = unknown
             if line.startswith(("window-start", "window-end")):
                 try:
                     cpu = cpu_times(target_pid)
                 except OSError:
                     cpu = None
-            lines.put((line.rstrip("\n"), cpu))
-        lines.put(("", None))
+                machine = machine_times()
+            lines.put((line.rstrip("\n"), cpu, machine))
+        lines.put(("", None, unknown))
 
     th = threading.Thread(target=reader, daemon=True)
     th.start()
@@ -464,9 +490,9 @@ def run_loadgen(
             if left <= 0:
                 raise RuntimeError("load generator timed out")
             try:
-                line, cpu = lines.get(timeout=min(left, 0.5))
+                line, cpu, machine = lines.get(timeout=min(left, 0.5))
             except queue.Empty:
-                line, cpu = "\0", None
+                line, cpu, machine = "\0", None, unknown
             now = time.monotonic()
             if in_window and rss_every and now >= next_rss:
                 kb = status_kb(target_pid, "VmRSS")
@@ -479,10 +505,12 @@ def run_loadgen(
                 break
             if line.startswith("window-start"):
                 marks["cpu0"] = cpu if cpu is not None else unknown
+                marks["machine0"] = machine
                 t0 = now
                 in_window = True
             elif line.startswith("window-end"):
                 marks["cpu1"] = cpu if cpu is not None else unknown
+                marks["machine1"] = machine
                 in_window = False
             last = line
         proc.wait(10)
@@ -495,6 +523,10 @@ def run_loadgen(
         (user0, sys0), (user1, sys1) = marks["cpu0"], marks["cpu1"]
         result["target_cpu_s"] = round(user1 + sys1 - user0 - sys0, 3)
         result["target_sys_s"] = round(sys1 - sys0, 3)
+    if "machine0" in marks and "machine1" in marks:
+        (busy0, soft0), (busy1, soft1) = marks["machine0"], marks["machine1"]
+        result["machine_cpu_s"] = round(busy1 - busy0, 3)
+        result["softirq_s"] = round(soft1 - soft0, 3)
     if rss:
         result["rss_kb_samples"] = rss
     return result
@@ -640,7 +672,8 @@ def short(p: Point) -> str:
         f"p50 {r.get('p50_ms')} p99 {r.get('p99_ms')} p99.9 {r.get('p999_ms')} ms, "
         f"delivered {r.get('delivered')}, cpu {r.get('target_cpu_pct')}% "
         f"({r.get('target_us_per_msg')} us/msg), loadgen {r.get('loadgen')} "
-        f"{r.get('loadgen_cpu_pct')}% ({r.get('loadgen_us_per_msg')} us/msg)"
+        f"{r.get('loadgen_cpu_pct')}% ({r.get('loadgen_us_per_msg')} us/msg), "
+        f"machine {r.get('machine_us_per_msg')} us/msg"
     )
 
 

@@ -64,6 +64,11 @@ def check_figures(p: fanout.Point) -> None:
     assert r["target_sys_us_per_msg"] <= r["target_us_per_msg"] + 0.01
     assert r["vmhwm_mb"] > 0.0
     assert r["loadgen_cpu_s"] > 0.0
+    # the whole machine's busy time covers the target's and the load generator's (the
+    # readings are taken a moment apart: a little slack); softirq is part of it
+    assert r["machine_cpu_s"] >= 0.8 * (r["target_cpu_s"] + r["loadgen_cpu_s"]) - 0.05
+    assert 0.0 <= r["softirq_s"] <= r["machine_cpu_s"]
+    assert r["machine_us_per_msg"] >= r["softirq_us_per_msg"] >= 0.0
     fmts = {v["variant"] for v in r["variants"] if v["subscribers"]}
     assert fmts == set(p.variants)
     for v in r["variants"]:
@@ -107,6 +112,22 @@ def test_wirelimit_c_tcp(feeder: fanout.Feeder) -> None:
     t = fanout.wirelimit_c_target()
     assert t is not None, "wirelimit.c did not compile"
     check_figures(measure(t, feeder, "tcp", ("format=json", "format=binary")))
+
+
+@pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
+def test_wirelimit_c_with_io_uring_websocket(feeder: fanout.Feeder) -> None:
+    """The C limit's io_uring mode (the relay's relay/_uring.h) delivers the same
+    messages; where the kernel refuses io_uring it says so and exits."""
+    t = fanout.wirelimit_c_target()
+    assert t is not None, "wirelimit.c did not compile"
+    from relay.fanout import BACKEND
+
+    if BACKEND != "io_uring":
+        pytest.skip(f"io_uring is not in use here: {BACKEND}")
+    p = measure(fanout.uring(t), feeder, "ws", MIX)
+    check_figures(p)
+    sizes = {v["variant"]: v["mean_bytes"] for v in p.result["variants"]}
+    assert sizes["format=binary"] == 64 + 4 * 946
 
 
 def test_naive(feeder: fanout.Feeder) -> None:
