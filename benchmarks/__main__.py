@@ -214,10 +214,19 @@ def summarize(points: Sequence[Point], extra: dict[str, Any]) -> dict[str, Any]:
         cap = summary["capacity"].get(sc)
         if not cap or "relay" not in cap:
             continue
-        # the wire's limit as the issue defines it: one write per frame (the joining
-        # C limit is information only, below)
-        per_frame = [t for t in cap if t.startswith("wirelimit") and not t.endswith("-joined")]
+        # the wire's limit as the issue defines it: one send() per socket per frame (the
+        # joining C limit and the one with io_uring batches are information only, below)
+        per_frame = [
+            t for t in cap if t.startswith("wirelimit") and not t.endswith(("-joined", "-uring"))
+        ]
         limit_name = max(per_frame, key=lambda t: cap[t], default=None)
+        if "wirelimit-c-uring" in cap:
+            add(
+                f"{sc}: relay capacity against the C limit with io_uring batches "
+                "(information: the relay's own way of sending, without the relay)",
+                f"relay {cap['relay']} vs wirelimit-c-uring {cap['wirelimit-c-uring']}",
+                None,
+            )
         if limit_name:
             lim = cap[limit_name]
             add(
@@ -251,6 +260,16 @@ def summarize(points: Sequence[Point], extra: dict[str, Any]) -> dict[str, Any]:
                     f"= {ratio:.2f}x",
                     ratio <= 1.5,
                 )
+                u = at(points, sc, "wirelimit-c-uring", n)
+                if u is not None and kept_up(u) and u.result.get("target_us_per_msg"):
+                    uu = u.result["target_us_per_msg"]
+                    add(
+                        f"{sc}: relay CPU per message against the C limit with io_uring "
+                        f"batches (N={n}; information)",
+                        f"{p.result['target_us_per_msg']} vs {uu} us "
+                        f"= {p.result['target_us_per_msg'] / uu:.2f}x",
+                        None,
+                    )
                 mr, ml = p.result.get("machine_us_per_msg"), q.result.get("machine_us_per_msg")
                 if mr and ml:
                     add(

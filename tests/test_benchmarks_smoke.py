@@ -570,6 +570,36 @@ def test_cpu_per_message_is_quoted_where_both_kept_up() -> None:
     ]
 
 
+def test_the_targets_compare_with_the_send_limit_and_quote_the_io_uring_one_apart() -> None:
+    """The issue's wire limit writes with one send() per socket: the C limit with io_uring
+    batches (and the joining one) are information, even where they hold more."""
+
+    def point(target: str, n: int, p99: float, us: float, machine: float) -> fanout.Point:
+        p = fanout.Point("ws-mix12", target, "ws", MIX, n)
+        p.result = {"p99_ms": p99, "delivered": 1.0, "connected": n, "source_hz": 120.0,
+                    "target_us_per_msg": us, "machine_us_per_msg": machine}  # fmt: skip
+        return p
+
+    points = [
+        point("relay", 500, 6.0, 9.0, 17.0), point("wirelimit-c", 500, 5.5, 8.0, 16.0),
+        point("wirelimit-c-uring", 500, 5.0, 7.0, 15.0),
+        point("relay", 750, 20.0, 8.5, 16.0), point("wirelimit-c", 750, 30.0, 9.0, 17.0),
+        point("wirelimit-c-uring", 750, 7.5, 7.5, 15.5),
+    ]  # fmt: skip
+    rows = {t["target"]: t for t in summarize(points, {})["targets"]}
+    cap = rows["ws-mix12: relay capacity >= 90% of the wire limit's"]
+    assert cap["measured"] == "relay 500 vs wirelimit-c 500" and cap["met"] is True
+    info = [t for t in rows.values() if "io_uring" in t["target"]]
+    assert [(t["measured"], t["met"]) for t in info] == [
+        ("relay 500 vs wirelimit-c-uring 750", None),
+        ("8.5 vs 7.5 us = 1.13x", None),
+    ]
+    cpu = rows["ws-mix12: relay CPU per message <= 1.5x the limit's (N=750)"]
+    assert cpu["measured"] == "8.5 vs 9.0 us = 0.94x"
+    machine = next(t for t in rows.values() if "whole machine" in t["target"])
+    assert machine["measured"] == "16.0 vs 17.0 us = 0.94x" and machine["met"] is None
+
+
 @pytest.mark.parametrize("value", ["0", "-2", "three"])
 def test_command_line_refuses_bad_repeats(value: str) -> None:
     res = subprocess.run(
