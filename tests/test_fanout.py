@@ -14,6 +14,7 @@ from collections.abc import Callable, Iterator
 import pytest
 
 import relay.fanout
+from tests import kernel_backend
 
 try:
     from relay._fanout import send_all as _built
@@ -23,22 +24,22 @@ send_all: Callable[..., list[tuple[int, int]]] = _built  # type: ignore[assignme
 needs_module = pytest.mark.skipif(_built is None, reason="relay._fanout is not built here")
 
 
-@pytest.fixture(params=["io_uring", "send"], autouse=True)
+@pytest.fixture(params=kernel_backend.BACKENDS, autouse=True)
 def backend(request: pytest.FixtureRequest) -> Iterator[str]:
     """Every test of send_all runs with each way it passes sends to the kernel."""
     if _built is None:
         yield str(request.param)
         return
-    from relay import _fanout
+    with kernel_backend.using(request.param) as name:
+        yield name
 
-    before = _fanout.backend()
-    try:
-        _fanout.set_backend(request.param)
-    except OSError as exc:
-        pytest.skip(f"io_uring is not available here: {exc}")
-    assert _fanout.backend() == request.param
-    yield str(request.param)
-    _fanout.set_backend(before)
+
+def _run(code: str, env: dict[str, str]) -> str:
+    """``code`` in a fresh interpreter with ``env``: its standard output."""
+    done = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=False
+    )
+    return done.stdout
 
 
 @pytest.fixture
@@ -166,15 +167,9 @@ def test_bad_arguments_raise(args: tuple[object, ...], error: type) -> None:
 def test_the_environment_switch_turns_it_off() -> None:
     code = "import relay.fanout as f; print(f.MODE, f.send_all is None)"
     env = {**os.environ, relay.fanout.ENV_SWITCH: "0"}
-    off = subprocess.run(
-        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=False
-    )
-    assert off.stdout.split() == ["off", f"({relay.fanout.ENV_SWITCH}=0)", "True"]
+    assert _run(code, env).split() == ["off", f"({relay.fanout.ENV_SWITCH}=0)", "True"]
     env[relay.fanout.ENV_SWITCH] = "1"
-    on = subprocess.run(
-        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=False
-    )
-    assert on.stdout.split() == ["C", "False"]
+    assert _run(code, env).split() == ["C", "False"]
 
 
 def test_ci_builds_the_module() -> None:
@@ -305,15 +300,9 @@ def test_an_unknown_backend_is_refused_and_the_current_one_stays(
 def test_the_uring_switch_chooses_send_and_the_default_says_which() -> None:
     code = "import relay.fanout as f, relay._fanout as m; print(f.BACKEND, '|', m.backend())"
     env = {**os.environ, relay.fanout.URING_SWITCH: "0"}
-    off = subprocess.run(
-        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=False
-    )
-    assert off.stdout.split("|") == [f"send ({relay.fanout.URING_SWITCH}=0) ", " send\n"]
+    assert _run(code, env).split("|") == [f"send ({relay.fanout.URING_SWITCH}=0) ", " send\n"]
     del env[relay.fanout.URING_SWITCH]
-    on = subprocess.run(
-        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=False
-    )
-    told, actual = (part.strip() for part in on.stdout.split("|"))
+    told, actual = (part.strip() for part in _run(code, env).split("|"))
     # io_uring where the kernel allows it; otherwise send, with the reason
     assert told == actual == "io_uring" or (
         actual == "send" and told.startswith("send (io_uring unavailable: ")

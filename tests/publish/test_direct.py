@@ -16,10 +16,11 @@ from websockets.asyncio.client import connect
 import relay.hub as relay_hub
 from relay.fanout import MODE as FANOUT_MODE
 from relay.protocol.binary import BinaryDecoder, FrameReceived
+from tests import kernel_backend as kernel_backends
 from tests.publish.helpers import http_get, running_relay, until
 
 
-@pytest.fixture(params=["io_uring", "send"], autouse=True)
+@pytest.fixture(params=kernel_backends.BACKENDS, autouse=True)
 def kernel_backend(request: pytest.FixtureRequest, write_path: str) -> Iterator[str]:
     """The C fan-out's tests run with each way it passes its sends to the kernel."""
     if write_path != "c-fanout":
@@ -27,15 +28,8 @@ def kernel_backend(request: pytest.FixtureRequest, write_path: str) -> Iterator[
             pytest.skip("the Python write path has no kernel backend to choose")
         yield str(request.param)
         return
-    from relay import _fanout
-
-    before = _fanout.backend()
-    try:
-        _fanout.set_backend(request.param)
-    except OSError as exc:
-        pytest.skip(f"io_uring is not available here: {exc}")
-    yield str(request.param)
-    _fanout.set_backend(before)
+    with kernel_backends.using(request.param) as name:
+        yield name
 
 
 def _slow_socket(rcvbuf: int = 4096) -> socket.socket:
