@@ -113,7 +113,7 @@ ring_supports(int fd)
 
 /* 0, or the errno that says why there is no ring */
 static int
-ring_open(void)
+uring_open(void)
 {
     if (ring.fd >= 0 && ring.pid == getpid()) {
         return 0;
@@ -295,20 +295,13 @@ ring_batch(const int *fds, ssize_t base, unsigned count, const char *const *bufs
     return submitted;
 }
 
-
-static int
-uring_open(void)
-{
-    return ring_open();
-}
-
 static ssize_t
 uring_send(const int *fds, ssize_t n, const char *const *bufs, const size_t *lens,
            const char *buf, size_t len, ssize_t *sent, int *broke)
 {
     ssize_t handled = 0;
     *broke = 0;
-    if (ring_open() != 0) {
+    if (uring_open() != 0) {
         *broke = 1;
         return 0;
     }

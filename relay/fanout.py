@@ -27,9 +27,9 @@ pure-Python write path then serves every subscriber, as it does when the module 
 built).
 
 The C module passes the sends of a call to the kernel as one io_uring batch where the
-kernel offers it (:data:`BACKEND` ``io_uring``: one system call for up to 256 sends, 10-15%
-less CPU per message here than a ``send()`` each), else one ``send()`` per socket
-(``send``). ``RELAY_URING=0`` chooses ``send``.
+kernel offers it (:data:`BACKEND` ``io_uring``: one system call for up to 256 sends; the
+relay's CPU per message 6-14% lower here than with a ``send()`` each), else one ``send()``
+per socket (``send``). ``RELAY_URING=0`` chooses ``send``.
 """
 
 from __future__ import annotations

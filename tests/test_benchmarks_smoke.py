@@ -117,7 +117,7 @@ def test_wirelimit_c_tcp(feeder: fanout.Feeder) -> None:
 @pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
 def test_wirelimit_c_with_io_uring_websocket(feeder: fanout.Feeder) -> None:
     """The C limit's io_uring mode (the relay's relay/_uring.h) delivers the same
-    messages; where the kernel refuses io_uring it says so and exits."""
+    messages (skipped where the relay itself could not open a ring)."""
     t = fanout.wirelimit_c_target()
     assert t is not None, "wirelimit.c did not compile"
     from relay.fanout import BACKEND

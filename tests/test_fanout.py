@@ -253,8 +253,9 @@ fds = [a.fileno() for a, _ in pairs]
 assert send_all(fds, b"parent-1") == []  # the parent's ring is open now
 pid = os.fork()
 if pid == 0:
-    code = 0 if send_all(fds, b"child") == [] else 3
-    os._exit(code)
+    # the child's own ring (io_uring): it must still be its backend after the call
+    ok = send_all(fds, b"child") == [] and _fanout.backend() == sys.argv[1]
+    os._exit(0 if ok else 3)
 assert os.waitpid(pid, 0)[1] == 0
 assert send_all(fds, b"parent-2") == []
 for _, b in pairs:
