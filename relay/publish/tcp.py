@@ -34,6 +34,7 @@ import orjson
 from relay import formats
 from relay.fanout import DirectPath
 from relay.hub import CLOSE_TOO_SLOW, Hub, Subscriber
+from relay.readinto import ReadInto
 from relay.security import AccessPolicy, Refusal, Ticket
 from relay.subscription import Subscription, SubscriptionError
 
@@ -62,7 +63,7 @@ def set_send_buffer(transport: asyncio.BaseTransport, size: int | None) -> None:
             logger.debug("could not set SO_SNDBUF", exc_info=True)
 
 
-class _TcpSubscriber(asyncio.Protocol):
+class _TcpSubscriber(ReadInto):
     """One TCP client: the hub's sink for it, and its handshake when negotiated."""
 
     framing = formats.TCP

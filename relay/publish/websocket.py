@@ -51,6 +51,7 @@ from relay.fanout import DirectPath
 from relay.hub import Hub, Subscriber
 from relay.publish.http import DEFAULT_STATIC, HttpRoutes, json_reply
 from relay.publish.tcp import set_send_buffer
+from relay.readinto import ReadInto
 from relay.security import AccessPolicy, Refusal, Ticket
 from relay.subscription import Subscription, SubscriptionError
 
@@ -60,7 +61,7 @@ DEFAULT_WRITE_LIMIT = 256 * 1024
 """Bytes a connection's transport may hold before it misses frames (~25 json frames)."""
 
 
-class _RelayConnection(ServerConnection):
+class _RelayConnection(ServerConnection, ReadInto):
     """A ServerConnection that keeps its sink's ``ok`` flag current.
 
     Everything that can change whether a prebuilt frame may be written goes through one

@@ -21,6 +21,7 @@ import time
 from collections.abc import Callable
 
 from relay.coords import Export
+from relay.readinto import ReadInto
 from relay.skeleton import SkeletonVariant
 from relay.sources.base import IngestSink, SourceState
 from relay.sources.stream import (
@@ -34,7 +35,7 @@ from relay.sources.stream import (
 log = logging.getLogger(__name__)
 
 
-class _CalcClient(asyncio.Protocol):
+class _CalcClient(ReadInto):
     """One connection: bytes in, stamped, decoded, published."""
 
     def __init__(
