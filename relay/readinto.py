@@ -14,7 +14,9 @@ A protocol that is also an ``asyncio.BufferedProtocol`` is read with ``recv_into
 into the buffer it offers. :class:`ReadInto` offers one buffer per thread (an event
 loop runs in one thread, and each read is handed on before the next) and passes the
 bytes received, copied to their own exact size, to the protocol's ``data_received``,
-so the protocol's code stays as it is.
+so the protocol's code stays as it is. The UDP source reads datagrams into the same
+buffer with ``recvfrom_into`` (``relay.sources.udp``): asyncio's datagram transport
+allocates 256 KiB per datagram the same way, and has no buffered variant.
 """
 
 from __future__ import annotations
@@ -28,7 +30,8 @@ READ_SIZE = 256 * 1024
 _local = threading.local()
 
 
-def _buffer() -> memoryview:
+def read_buffer() -> memoryview:
+    """This thread's read buffer (``READ_SIZE`` bytes): valid until the next read."""
     view: memoryview | None = getattr(_local, "view", None)
     if view is None:
         view = _local.view = memoryview(bytearray(READ_SIZE))
@@ -43,7 +46,7 @@ class ReadInto(asyncio.Protocol, asyncio.BufferedProtocol):
     same way and the protocol sees the same calls."""
 
     def get_buffer(self, sizehint: int) -> memoryview:
-        return _buffer()
+        return read_buffer()
 
     def buffer_updated(self, nbytes: int) -> None:
-        self.data_received(_buffer()[:nbytes].tobytes())
+        self.data_received(read_buffer()[:nbytes].tobytes())

@@ -3,8 +3,9 @@
 asyncio reads a plain protocol's socket with ``recv(256 KiB)``: a 256 KiB allocation per
 read, which on glibc either costs ``mmap``/``mremap``/``munmap`` each time or, once the
 allocator's mmap threshold has risen, leaves the heap growing with fragments (at 1,000
-subscribers, +7 MB of free heap in 270 s while the bytes in use stayed flat). Each test
-here makes a peer send many small messages, one read each, to a real relay socket and
+subscribers, +7 MB of free heap in 270 s while the bytes in use stayed flat). The UDP
+source's datagram transport did the same with ``recvfrom``. Each test here makes a peer
+send many small messages, one read each, to a real relay socket and
 checks, with ``tracemalloc``, that no read left a transient allocation anywhere near
 that size, and that every message still did what it should. The clients read with small
 buffers of their own (``sock_recv(4096)``), so their reads cannot hide the relay's.
@@ -21,6 +22,7 @@ from collections.abc import Awaitable, Callable
 
 from relay.sources.factory import source_from_url
 from relay.sources.tcp import TcpSource
+from relay.sources.udp import UdpSource
 from tests.publish.helpers import running_relay, until
 from tests.sources.standins import (
     AxisNeuronStandIn,
@@ -29,6 +31,7 @@ from tests.sources.standins import (
     run_source,
     stop,
     stream_frames,
+    wait_until,
 )
 
 TRANSIENT_LIMIT = 64 * 1024
@@ -164,3 +167,25 @@ async def test_many_subscribers_reading_at_once_get_their_own_bytes() -> None:
         hello = data.split(b"\n", 1)[0]
         assert b'"type":"hello"' in hello
         assert f'"bones":["{bones[i % 5]}"]'.encode() in hello, hello
+
+
+async def test_udp_source_datagrams_are_read_without_a_buffer_per_read() -> None:
+    source = source_from_url("udp://127.0.0.1:0?format=binary")
+    assert isinstance(source, UdpSource)
+    sink = RecordingSink()
+    task = await run_source(source, sink)
+    await wait_until(lambda: source.bound is not None)
+    assert source.bound is not None
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as out:
+
+        async def datagrams() -> None:
+            for i in range(30):
+                out.sendto(frame_bytes(i), source.bound)  # type: ignore[arg-type]
+                await spaced()
+            await sink.wait_frames(30)
+
+        excess = await transient_peak(datagrams)
+    await stop(task)
+    assert sink.indices == list(range(30))
+    assert [p.raw for p in sink.frames] == [frame_bytes(i) for i in range(30)]
+    assert excess < TRANSIENT_LIMIT, f"{excess} bytes at once for 30 datagrams"

@@ -25,6 +25,7 @@ import time
 from collections import OrderedDict
 
 from relay.coords import Export
+from relay.readinto import read_buffer
 from relay.skeleton import SkeletonVariant
 from relay.sources.base import IngestSink, SourceState
 from relay.sources.stream import (
@@ -42,12 +43,34 @@ RECEIVE_BUFFER = 1 << 20
 """SO_RCVBUF asked for: about a quarter of a second of 59-bone frames at 120 Hz x 2."""
 
 
-class _Receiver(asyncio.DatagramProtocol):
-    def __init__(self, source: UdpSource, sink: IngestSink) -> None:
+DATAGRAMS_PER_WAKE = 16
+"""Datagrams read each time the socket is readable (asyncio's transport reads one): a
+frame split in two arrives as two, and both are decoded in one turn of the loop."""
+
+
+class _Receiver:
+    """Reads the bound socket with ``recvfrom_into`` into the thread's read buffer
+    (``relay.readinto``): asyncio's datagram transport would allocate 256 KiB per
+    datagram, and a one-frame datagram's bytes stay in the ring as the frame's ``raw``."""
+
+    def __init__(self, source: UdpSource, sink: IngestSink, sock: socket.socket) -> None:
         self.source = source
         self.sink = sink
+        self.sock = sock
         self.feeders: OrderedDict[Address, StreamFeeder] = OrderedDict()
         self.failed: asyncio.Future[BaseException] = asyncio.get_running_loop().create_future()
+
+    def readable(self) -> None:
+        view = read_buffer()
+        for _ in range(DATAGRAMS_PER_WAKE):
+            try:
+                n, addr = self.sock.recvfrom_into(view)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:  # an ICMP error reported for an earlier datagram
+                self.error_received(exc)
+                return
+            self.datagram_received(view[:n].tobytes(), addr)
 
     def datagram_received(self, data: bytes, addr: Address) -> None:
         t = time.time()  # the arrival stamp, before decoding
@@ -74,6 +97,23 @@ class _Receiver(asyncio.DatagramProtocol):
     def error_received(self, exc: Exception) -> None:
         self.source.receive_errors += 1
         log.debug("udp source %s: %s", self.source.url, exc)
+
+
+async def _bind(loop: asyncio.AbstractEventLoop, host: str, port: int) -> socket.socket:
+    """A non-blocking UDP socket bound to ``host:port`` (the first address that binds)."""
+    infos = await loop.getaddrinfo(host, port, type=socket.SOCK_DGRAM, proto=socket.IPPROTO_UDP)
+    error: OSError = OSError(f"no address for {host!r}")
+    for family, kind, proto, _, addr in infos:
+        sock = socket.socket(family, kind, proto)
+        try:
+            sock.setblocking(False)
+            sock.bind(addr)
+        except OSError as exc:
+            sock.close()
+            error = exc
+            continue
+        return sock
+    raise error
 
 
 class UdpSource(StreamSource):
@@ -112,12 +152,8 @@ class UdpSource(StreamSource):
         loop = asyncio.get_running_loop()
         reported = False
         while True:
-            receiver = _Receiver(self, sink)
             try:
-                transport, _ = await loop.create_datagram_endpoint(
-                    lambda r=receiver: r,  # type: ignore[misc]
-                    local_addr=(self.host, self.port),
-                )
+                sock = await _bind(loop, self.host, self.port)
             except OSError as exc:
                 reason = f"cannot bind {self.host}:{self.port}: {exc}"
                 self.detail = reason
@@ -129,23 +165,23 @@ class UdpSource(StreamSource):
                 await asyncio.sleep(self.backoff.next_delay())
                 continue
             break
-        self._receiver = receiver
-        sock = transport.get_extra_info("socket")
-        if sock is not None:
-            # room for bursts while the loop is busy elsewhere (the kernel may cap it)
-            with contextlib.suppress(OSError):
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER)
-            with contextlib.suppress(OSError):
-                self.receive_buffer = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
-        sockname = transport.get_extra_info("sockname")
+        receiver = self._receiver = _Receiver(self, sink, sock)
+        # room for bursts while the loop is busy elsewhere (the kernel may cap it)
+        with contextlib.suppress(OSError):
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER)
+        with contextlib.suppress(OSError):
+            self.receive_buffer = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        sockname = sock.getsockname()
         self.bound = (str(sockname[0]), int(sockname[1]))
         self.connection = "listening"
         self.detail = f"listening on {self.bound[0]}:{self.bound[1]}"
         log.info("udp source %s: %s", self.url, self.detail)
+        loop.add_reader(sock.fileno(), receiver.readable)
         try:
             raise await receiver.failed
         finally:
-            transport.close()
+            loop.remove_reader(sock.fileno())
+            sock.close()
             self.connection = "idle"
 
     def statistics(self) -> dict[str, object]:

@@ -141,3 +141,15 @@ async def test_port_in_use_retries_until_free() -> None:
         await sink.wait_frames(1)
     await stop(task)
     assert sink.indices == [7]
+
+
+async def test_a_burst_larger_than_one_wake_reads_arrives_whole_and_in_order() -> None:
+    sink = RecordingSink()
+    source, task, addr = await started("udp://127.0.0.1:0?format=binary", sink)
+    with sender() as s:
+        for i in range(100):  # queued together: the socket is read 16 at a time
+            s.sendto(frame_bytes(i), addr)
+        await sink.wait_frames(100)
+    await stop(task)
+    assert sink.indices == list(range(100))
+    assert source.datagrams == 100
