@@ -22,16 +22,16 @@ from collections.abc import Awaitable, Callable
 
 from relay.sources.factory import source_from_url
 from relay.sources.tcp import TcpSource
-from relay.sources.udp import UdpSource
 from tests.publish.helpers import running_relay, until
 from tests.sources.standins import (
     AxisNeuronStandIn,
     RecordingSink,
     frame_bytes,
     run_source,
+    started_udp,
     stop,
     stream_frames,
-    wait_until,
+    udp_sender,
 )
 
 TRANSIENT_LIMIT = 64 * 1024
@@ -170,17 +170,13 @@ async def test_many_subscribers_reading_at_once_get_their_own_bytes() -> None:
 
 
 async def test_udp_source_datagrams_are_read_without_a_buffer_per_read() -> None:
-    source = source_from_url("udp://127.0.0.1:0?format=binary")
-    assert isinstance(source, UdpSource)
     sink = RecordingSink()
-    task = await run_source(source, sink)
-    await wait_until(lambda: source.bound is not None)
-    assert source.bound is not None
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as out:
+    _, task, addr = await started_udp("udp://127.0.0.1:0?format=binary", sink)
+    with udp_sender() as out:
 
         async def datagrams() -> None:
             for i in range(30):
-                out.sendto(frame_bytes(i), source.bound)  # type: ignore[arg-type]
+                out.sendto(frame_bytes(i), addr)
                 await spaced()
             await sink.wait_frames(30)
 

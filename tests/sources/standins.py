@@ -10,6 +10,7 @@ import asyncio
 import contextlib
 import itertools
 import math
+import socket
 import time
 from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass, field
@@ -19,6 +20,8 @@ import numpy as np
 from relay.model import Frame, Tokens, empty_frame_data
 from relay.protocol.binary import encode_frame
 from relay.sources.base import SourceState, Wire
+from relay.sources.factory import source_from_url
+from relay.sources.udp import UdpSource
 
 
 def make_frame(index: int, *, bones: int = 21, avatar: int = 0, name: str = "Avatar00") -> Frame:
@@ -188,6 +191,24 @@ async def run_source(source: object, sink: RecordingSink) -> asyncio.Task[None]:
     task = asyncio.create_task(source.run(sink), name="source under test")  # type: ignore[attr-defined]
     await asyncio.sleep(0)
     return task
+
+
+async def started_udp(
+    url: str, sink: RecordingSink
+) -> tuple[UdpSource, asyncio.Task[None], tuple[str, int]]:
+    """A ``udp://`` source from ``url`` running into ``sink``, once it is bound."""
+    source = source_from_url(url)
+    assert isinstance(source, UdpSource)
+    task = await run_source(source, sink)
+    await wait_until(lambda: source.bound is not None)
+    assert source.bound is not None
+    return source, task, source.bound
+
+
+def udp_sender() -> socket.socket:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    return s
 
 
 async def stop(task: asyncio.Task[None]) -> None:

@@ -8,31 +8,23 @@ import socket
 from relay.sources.factory import source_from_url
 from relay.sources.udp import UdpSource
 
-from .standins import RecordingSink, frame_bytes, run_source, stop, wait_until
+from .standins import (
+    RecordingSink,
+    frame_bytes,
+    run_source,
+    started_udp,
+    stop,
+    udp_sender,
+    wait_until,
+)
 
 GARBAGE = bytes(range(1, 250)) * 4
 
 
-async def started(
-    url: str, sink: RecordingSink
-) -> tuple[UdpSource, asyncio.Task[None], tuple[str, int]]:
-    source = source_from_url(url)
-    assert isinstance(source, UdpSource)
-    task = await run_source(source, sink)
-    await wait_until(lambda: source.bound is not None)
-    return source, task, source.bound
-
-
-def sender() -> socket.socket:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    return s
-
-
 async def test_one_frame_per_datagram() -> None:
     sink = RecordingSink()
-    source, task, addr = await started("udp://127.0.0.1:0?format=binary", sink)
-    with sender() as s:
+    source, task, addr = await started_udp("udp://127.0.0.1:0?format=binary", sink)
+    with udp_sender() as s:
         for i in range(20):
             s.sendto(frame_bytes(i), addr)
         await sink.wait_frames(20)
@@ -48,10 +40,10 @@ async def test_one_frame_per_datagram() -> None:
 async def test_frames_split_1024_then_the_rest_are_reassembled() -> None:
     """Axis Neuron on macOS: a 59-bone frame (3,848 bytes) as 1024 bytes, then the rest."""
     sink = RecordingSink()
-    source, task, addr = await started("udp://127.0.0.1:0", sink)
+    source, task, addr = await started_udp("udp://127.0.0.1:0", sink)
     frames = [frame_bytes(i, bones=59) for i in range(30)]
     assert len(frames[0]) == 3848
-    with sender() as s:
+    with udp_sender() as s:
         for f in frames:
             s.sendto(f[:1024], addr)
             s.sendto(f[1024:], addr)
@@ -68,8 +60,8 @@ async def test_frames_split_1024_then_the_rest_are_reassembled() -> None:
 async def test_interleaved_senders_each_get_their_own_decoder() -> None:
     """Two senders whose split frames interleave: one shared byte stream would cut both."""
     sink = RecordingSink()
-    source, task, addr = await started("udp://127.0.0.1:0", sink)
-    with sender() as a, sender() as b:
+    source, task, addr = await started_udp("udp://127.0.0.1:0", sink)
+    with udp_sender() as a, udp_sender() as b:
         for i in range(10):
             fa = frame_bytes(i, bones=59, avatar=0, name="A")
             fb = frame_bytes(100 + i, bones=59, avatar=1, name="B")
@@ -90,9 +82,9 @@ async def test_interleaved_senders_each_get_their_own_decoder() -> None:
 
 async def test_garbage_and_oversize_datagrams_cost_only_their_bytes() -> None:
     sink = RecordingSink()
-    source, task, addr = await started("udp://127.0.0.1:0?format=binary", sink)
+    source, task, addr = await started_udp("udp://127.0.0.1:0?format=binary", sink)
     big = bytes(range(1, 251)) * 240  # 60,000 bytes of noise in one datagram
-    with sender() as s:
+    with udp_sender() as s:
         s.sendto(frame_bytes(0), addr)
         s.sendto(GARBAGE, addr)
         s.sendto(frame_bytes(1), addr)
@@ -110,8 +102,8 @@ async def test_garbage_and_oversize_datagrams_cost_only_their_bytes() -> None:
 
 async def test_too_many_senders_forgets_the_quietest() -> None:
     sink = RecordingSink()
-    source, task, addr = await started("udp://127.0.0.1:0?senders=2", sink)
-    socks = [sender() for _ in range(3)]
+    source, task, addr = await started_udp("udp://127.0.0.1:0?senders=2", sink)
+    socks = [udp_sender() for _ in range(3)]
     try:
         for k, s in enumerate(socks):
             s.sendto(frame_bytes(k), addr)
@@ -136,7 +128,7 @@ async def test_port_in_use_retries_until_free() -> None:
     assert sink.states[0][0] == "reconnecting" and "cannot bind" in sink.states[0][1]
     holder.close()
     await wait_until(lambda: source.bound is not None)
-    with sender() as s:
+    with udp_sender() as s:
         s.sendto(frame_bytes(7), ("127.0.0.1", port))
         await sink.wait_frames(1)
     await stop(task)
@@ -145,9 +137,9 @@ async def test_port_in_use_retries_until_free() -> None:
 
 async def test_a_burst_larger_than_one_wake_reads_arrives_whole_and_in_order() -> None:
     sink = RecordingSink()
-    source, task, addr = await started("udp://127.0.0.1:0?format=binary", sink)
-    with sender() as s:
-        for i in range(100):  # queued together: the socket is read 16 at a time
+    source, task, addr = await started_udp("udp://127.0.0.1:0?format=binary", sink)
+    with udp_sender() as s:
+        for i in range(100):  # queued together, more than one wake reads: none lost or reordered
             s.sendto(frame_bytes(i), addr)
         await sink.wait_frames(100)
     await stop(task)
