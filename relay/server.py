@@ -46,6 +46,7 @@ from typing import Any, TextIO, cast
 
 from relay.config import DEFAULT_SOURCE, Settings
 from relay.errors import SubscriptionError
+from relay.gcpolicy import settle
 from relay.hub import Hub
 from relay.lifecycle import EXIT_FAILURE, EXIT_OK, EXIT_USAGE, Lifecycle, Phase, periodic
 from relay.publish.tcp import TcpPublisher
@@ -228,6 +229,7 @@ class Relay:
         except (SubscriptionError, ValueError) as exc:
             logger.error("cannot start: %s", exc)
             return EXIT_USAGE
+        settle()  # what start-up made is never traversed by a collection again
         return await self.serve()
 
     async def __aenter__(self) -> Relay:

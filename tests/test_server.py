@@ -11,6 +11,7 @@ import logging
 import os
 import signal
 import socket
+import struct
 import time
 import urllib.request
 from collections.abc import Callable
@@ -456,3 +457,53 @@ async def test_a_relay_is_started_once() -> None:
             await relay.start()
     with pytest.raises(RuntimeError, match="started already"):
         await relay.start()
+
+
+def listen_queue(sock: socket.socket) -> int:
+    """The kernel's queue of a listening socket (Linux ``TCP_INFO``: ``tcpi_sacked``
+    holds a listener's backlog)."""
+    with socket.fromfd(sock.fileno(), sock.family, sock.type) as dup:
+        info = dup.getsockopt(socket.IPPROTO_TCP, socket.TCP_INFO, 104)
+    backlog: int = struct.unpack_from("I", info, 28)[0]
+    return backlog
+
+
+async def test_a_burst_of_connections_waits_in_the_kernel_not_in_the_event_loop() -> None:
+    from relay.publish.turnstile import LISTEN_QUEUE
+
+    relay = Relay(
+        settings(tcp=(TcpListen("127.0.0.1", 0),)), out=io.StringIO(), handle_signals=False
+    )
+    async with relay:
+        servers = [relay.ws._server, relay.tcp[0]._server]
+        sockets = [s for server in servers if server is not None for s in server.sockets]
+        assert len(sockets) == 2
+        # asyncio accepts a few per pass (the servers' backlog); the kernel holds the rest
+        assert [listen_queue(s) for s in sockets] == [LISTEN_QUEUE, LISTEN_QUEUE]
+        answered = await asyncio.to_thread(burst_then_ask, relay.ws.port, 300, 5)
+        assert answered == 5  # every one accepted and answered, none turned away
+
+
+def burst_then_ask(port: int, burst: int, asked: int) -> int:
+    """Open ``burst`` connections at once, then ask ``/healthz`` on the first ``asked``;
+    how many got 200 (blocking: run it in a thread)."""
+    conns = [socket.create_connection(("127.0.0.1", port), timeout=10) for _ in range(burst)]
+    try:
+        for c in conns[:asked]:
+            c.sendall(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+        return sum(c.recv(100).startswith(b"HTTP/1.1 200") for c in conns[:asked])
+    finally:
+        for c in conns:
+            c.close()
+
+
+async def test_a_relay_left_at_once_after_its_start_exits_0_without_a_traceback(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    relay = Relay(
+        settings(tcp=(TcpListen("127.0.0.1", 0),)), out=io.StringIO(), handle_signals=False
+    )
+    async with relay:
+        pass  # the shutdown begins before the listeners' tasks first run
+    assert relay.exit_code == 0
+    assert not [r for r in caplog.records if r.exc_info], [r.getMessage() for r in caplog.records]

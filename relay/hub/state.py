@@ -163,8 +163,11 @@ class Group:
         self.plan: DirectPlan[Subscriber] | None = None
 
     def touch(self) -> None:
-        """``clean`` changed: the next frame plans its direct writes afresh."""
+        """``clean`` changed: the next frame plans its direct writes afresh (the old plan
+        is let go now: it lists subscribers that may have left, and they refer to this
+        group, a cycle the garbage collector would have to find)."""
         self.epoch[0] += 1
+        self.plan = None
 
     def __len__(self) -> int:
         return len(self.clean) + len(self.dirty) + len(self.behind)

@@ -57,15 +57,14 @@ from relay.errors import Refusal, SubscriptionError
 from relay.hub import Hub, Sink, Subscriber
 from relay.jsonbound import loads_bounded
 from relay.logs import RateLimitedLog
+from relay.publish.http import bearer, single_header
 from relay.publish.tcp import set_send_buffer
 from relay.publish.websocket import WebSocketSink
 from relay.publish.wsconn import (
     RelayConnection,
     RelayServer,
-    bearer,
     close_as_asked,
     peer_name,
-    single_header,
 )
 from relay.render import foxglove as fg
 from relay.render.ros import FrameNames

@@ -4,7 +4,9 @@
 ``/static/<file>`` (the dashboard). Independent of the WebSocket library: a route takes
 a path (and the token the request carried) and gives back ``(status, content type,
 body)``; ``websocket.py`` turns that into the handshake's HTTP response, after checking
-the request's Host.
+the request's Host. The handshake's header helpers live here too: a header that may
+appear once (:func:`single_header`) and the ``Authorization: Bearer`` token
+(:func:`bearer`).
 
 When the relay requires tokens, ``/api/status`` and ``/metrics`` require one too (the
 ``token`` query option or ``Authorization: Bearer``: Prometheus sends the latter with
@@ -15,19 +17,25 @@ secrets, and the dashboard asks for the token itself.
 
 from __future__ import annotations
 
+import gc
 import html
+import http
 import mimetypes
 from collections.abc import Callable
+from email.utils import formatdate
 from pathlib import Path
 from urllib.parse import parse_qsl, unquote
 
 import orjson
 from prometheus_client import CollectorRegistry, generate_latest
 from prometheus_client.exposition import CONTENT_TYPE_LATEST
+from websockets.datastructures import Headers
+from websockets.http11 import Response
 
 from relay.errors import Refusal
+from relay.gcpolicy import watch
 from relay.hub import Hub
-from relay.publish.metrics import AccessCollector, HubCollector, OutputCollector
+from relay.publish.metrics import AccessCollector, GcCollector, HubCollector, OutputCollector
 
 __all__ = [
     "DEFAULT_STATIC",
@@ -94,6 +102,7 @@ class HttpRoutes:
         self.status_extra = status_extra
         self.registry = CollectorRegistry(auto_describe=False)
         self.registry.register(HubCollector(hub))
+        self.registry.register(GcCollector(watch(), gc.get_freeze_count))
 
     def handle(self, raw_path: str, token: str | None = None) -> Reply:
         """The reply to a GET of ``raw_path``; ``token``: from the request's
@@ -168,4 +177,34 @@ def _query_token(query: str) -> str | None:
     for key, value in parse_qsl(query, keep_blank_values=True):
         if key == "token":
             return value or None
+    return None
+
+
+def response(status: int, content_type: str, body: bytes) -> Response:
+    """An HTTP answer to a handshake (a refusal, or a route's reply); the connection closes."""
+    headers = Headers(
+        [
+            ("Date", formatdate(usegmt=True)),
+            ("Connection", "close"),
+            ("Content-Length", str(len(body))),
+            ("Content-Type", content_type),
+            ("Cache-Control", "no-store"),
+        ]
+    )
+    return Response(status, http.HTTPStatus(status).phrase, headers, body)
+
+
+def single_header(headers: Headers, name: str) -> str | None:
+    """A header that may appear once; Refusal(400) when a request repeats it (a second
+    Host or Origin would let two checks read two different values)."""
+    values = headers.get_all(name)
+    if len(values) > 1:
+        raise Refusal(400, f"more than one {name} header", "headers")
+    return values[0] if values else None
+
+
+def bearer(value: str | None) -> str | None:
+    """The token of an ``Authorization: Bearer`` header."""
+    if value and value[:7].lower() == "bearer ":
+        return value[7:].strip() or None
     return None

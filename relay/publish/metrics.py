@@ -1,7 +1,8 @@
 """The relay's Prometheus metrics (subscriber-api.md section 4, ``/metrics``): collectors
 that read a component's statistics at each scrape.
 
-The hub's (:class:`HubCollector`, registered by relay.publish.http's routes), the access
+The hub's (:class:`HubCollector`, registered by relay.publish.http's routes, with the
+garbage collector's, :class:`GcCollector`), the access
 policy's (:class:`AccessCollector`), the push outputs' (:class:`OutputCollector`) and
 NATS's (:class:`NatsCollector`); each is registered on the HTTP routes' registry
 (``routes.registry.register(...)``).
@@ -18,10 +19,47 @@ from prometheus_client.core import (
     HistogramMetricFamily,
 )
 
+from relay.gcpolicy import Pauses
+
 if TYPE_CHECKING:
     from relay.hub import Hub
 
 _BAD_REASONS = frozenset({"garbage", "junk", "noise", "no-header", "no header"})
+
+
+class GcCollector:
+    """Prometheus metrics of the garbage collector's pauses (relay.gcpolicy): a
+    collection holds the event loop, so a long one shows as frames that came late."""
+
+    def __init__(self, pauses: Pauses, frozen: Callable[[], int]) -> None:
+        self.pauses = pauses
+        self.frozen = frozen
+
+    def collect(self) -> Iterator[Any]:
+        p = self.pauses
+        count = CounterMetricFamily(
+            "relay_gc_collections", "Garbage collections, by generation", labels=["generation"]
+        )
+        took = CounterMetricFamily(
+            "relay_gc_pause_seconds",
+            "Time the garbage collector held the event loop, by generation",
+            labels=["generation"],
+        )
+        longest = GaugeMetricFamily(
+            "relay_gc_pause_max_seconds",
+            "The longest single collection since start, by generation",
+            labels=["generation"],
+        )
+        for g in range(3):
+            count.add_metric([str(g)], p.collections[g])
+            took.add_metric([str(g)], p.seconds[g])
+            longest.add_metric([str(g)], p.longest[g])
+        yield from (count, took, longest)
+        yield GaugeMetricFamily(
+            "relay_gc_frozen_objects",
+            "Objects of start-up moved out of the collector's reach (gc.freeze)",
+            value=self.frozen(),
+        )
 
 
 class AccessCollector:

@@ -43,10 +43,12 @@ import orjson
 from relay import messages
 from relay.errors import Refusal, SubscriptionError
 from relay.framing import TCP, Framing
+from relay.gcpolicy import let_go
 from relay.hub import CLOSE_TOO_SLOW, Hub, Reservation, Subscriber
 from relay.jsonbound import loads_bounded
 from relay.publish.dropin import DROPIN, KernelQueue
 from relay.publish.sinks import TransportSink
+from relay.publish.turnstile import ACCEPT_BATCH, widen_queue
 from relay.readinto import ReadInto
 from relay.security import AccessPolicy, Hold, Ticket
 from relay.subscription import Subscription
@@ -245,7 +247,9 @@ class _TcpSubscriber(ReadInto, TransportSink):
                 slot.release()
         self.hold = self.ticket = self.reservation = None
         self.listener.clients.discard(self)
+        let_go(self.transport)
         self.transport = None
+        self._detached()  # its direct path held ``can_write``: a cycle
 
     # -- handshake -----------------------------------------------------------------------
 
@@ -412,8 +416,9 @@ class TcpPublisher:
     async def start(self) -> None:
         loop = asyncio.get_running_loop()
         self._server = await loop.create_server(
-            lambda: _TcpSubscriber(self), self.host, self.port, ssl=self.ssl
+            lambda: _TcpSubscriber(self), self.host, self.port, ssl=self.ssl, backlog=ACCEPT_BATCH
         )
+        widen_queue(self._server.sockets)  # a burst waits in the kernel, not the loop
         self.port = int(self._server.sockets[0].getsockname()[1])
         logger.info("TCP %s listener on %s", self.kind, self.url)
 
@@ -422,7 +427,8 @@ class TcpPublisher:
             await self.start()
         assert self._server is not None
         try:
-            await self._server.serve_forever()
+            if self._server.sockets:  # not closed by a shutdown before this task ran
+                await self._server.serve_forever()
         finally:
             await self.close()
 

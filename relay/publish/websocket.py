@@ -56,18 +56,22 @@ from relay.errors import Refusal, SubscriptionError
 from relay.framing import WEBSOCKET, Framing, websocket_frame
 from relay.hub import Hub, Subscriber
 from relay.jsonbound import loads_bounded
-from relay.publish.http import DEFAULT_STATIC, AccessCollector, HttpRoutes
+from relay.publish.http import (
+    DEFAULT_STATIC,
+    AccessCollector,
+    HttpRoutes,
+    bearer,
+    response,
+    single_header,
+)
 from relay.publish.sinks import TransportSink
 from relay.publish.tcp import set_send_buffer
 from relay.publish.wsconn import (
     CLOSE_GRACE,
     RelayConnection,
     RelayServer,
-    bearer,
     close_as_asked,
     peer_name,
-    response,
-    single_header,
 )
 from relay.security import AccessPolicy
 
@@ -142,6 +146,11 @@ class WebSocketSink(TransportSink):
 
     def request_catch_up(self) -> None:
         self.catch_up_wanted.set()
+
+    def detach(self) -> None:
+        """The connection has ended: write nowhere from now on, and hold no reference to
+        itself (its direct path held ``can_write``), so it is freed as it ends."""
+        self._detached()
 
     def control(self, message: dict[str, object]) -> None:
         """A JSON text message (hello, pong) through the same direct path."""
@@ -283,6 +292,8 @@ class WebSocketPublisher(RelayServer):
             if handle is not None:
                 self.hub.unsubscribe(handle)
             conn.release_slots()
+            sink.detach()
+            conn.untrace()
             self.connections -= 1
 
     async def _read(self, conn: ServerConnection, sink: WebSocketSink) -> None:

@@ -20,31 +20,26 @@ live view (relay.publish.foxglove), so that a client is admitted the same way on
   and the budget), so that a reload applies to the connections that come after it;
 - it keeps its sink's ``ok`` flag current (open, no fragmented send in progress, under
   its write bound), so that the hub's write path reads one attribute per frame;
-- the handshake's helpers: a header that may appear once (:func:`single_header`), the
-  bearer token (:func:`bearer`), the peer's address, an HTTP answer (:func:`response`);
+- the peer's address and name (the handshake's header helpers are in relay.publish.http);
 - :class:`RelayServer`, the listening side both publishers share: websockets' server
   bound with :class:`RelayConnection` (compression off, the policy's message bound, the
-  publisher's write bound and timeouts), serving until cancelled, stopping accepting,
-  closing every connection with 1001 (aborted when the peer never takes the close), and
-  a refused handshake's answer; :func:`close_as_asked`, the close the hub asked for.
+  publisher's write bound and timeouts), handshakes a few at a time
+  (relay.publish.turnstile), stopping accepting, closing every connection with 1001
+  (aborted when the peer never takes the close); :func:`close_as_asked`.
 
-The checks themselves (Host, Origin, token, the slot pools) are relay.security's.
-"""
+The checks (Host, Origin, token, the slot pools) are relay.security's."""
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import http
 import logging
 import random
 import ssl as ssl_module
 from collections.abc import Awaitable, Callable, Sequence
-from email.utils import formatdate
 from typing import TYPE_CHECKING, ClassVar, Protocol
 
 from websockets.asyncio.server import Server, ServerConnection, serve
-from websockets.datastructures import Headers
 from websockets.frames import Frame, Opcode
 from websockets.http11 import Request, Response
 from websockets.protocol import CONNECTING, OPEN, Event
@@ -52,7 +47,9 @@ from websockets.typing import Subprotocol
 
 from relay.budget import MessageBudget
 from relay.errors import Refusal, SubscriptionError
-from relay.publish.http import json_reply
+from relay.gcpolicy import let_go, nothing, untraced
+from relay.publish.http import json_reply, response
+from relay.publish.turnstile import ACCEPT_BATCH, Turnstile, widen_queue
 from relay.readinto import ReadInto, read_buffer
 from relay.security import AccessPolicy, Hold, Ticket
 
@@ -298,6 +295,21 @@ class RelayConnection(ServerConnection, ReadInto):
         self.release_slots()
         super().connection_lost(exc)
         self.refresh()
+        # No reference cycle may outlive the connection: its objects are then freed as
+        # it ends, not left to a full garbage collection, which stalls the event loop
+        # in proportion to every connection that ended since the last one (a flood of
+        # refused handshakes: tens of milliseconds, frames superseded for everyone)
+        self.recv_messages.pause = self.recv_messages.resume = nothing
+        self.relay_sink = None
+        let_go(self.transport)
+        self.untrace()
+
+    def untrace(self) -> None:
+        """Drop the tracebacks of the errors the connection keeps (why it was lost, why
+        its parser or handshake failed): each holds the frames it was raised through,
+        the connection among their locals, a cycle. Their messages stay."""
+        protocol = self.protocol
+        untraced(self.connection_exc, protocol.parser_exc, protocol.handshake_exc)
 
     def start_keepalive(self) -> None:
         """websockets' keepalive, its first ping at a random point of the first interval.
@@ -316,36 +328,6 @@ class RelayConnection(ServerConnection, ReadInto):
     async def _staggered_keepalive(self, offset: float) -> None:
         await asyncio.sleep(offset)
         await self.keepalive()
-
-
-def response(status: int, content_type: str, body: bytes) -> Response:
-    """An HTTP answer to a handshake (a refusal, or a route's reply); the connection closes."""
-    headers = Headers(
-        [
-            ("Date", formatdate(usegmt=True)),
-            ("Connection", "close"),
-            ("Content-Length", str(len(body))),
-            ("Content-Type", content_type),
-            ("Cache-Control", "no-store"),
-        ]
-    )
-    return Response(status, http.HTTPStatus(status).phrase, headers, body)
-
-
-def single_header(headers: Headers, name: str) -> str | None:
-    """A header that may appear once; Refusal(400) when a request repeats it (a second
-    Host or Origin would let two checks read two different values)."""
-    values = headers.get_all(name)
-    if len(values) > 1:
-        raise Refusal(400, f"more than one {name} header", "headers")
-    return values[0] if values else None
-
-
-def bearer(value: str | None) -> str | None:
-    """The token of an ``Authorization: Bearer`` header."""
-    if value and value[:7].lower() == "bearer ":
-        return value[7:].strip() or None
-    return None
 
 
 def peer_address(conn: ServerConnection) -> str:
@@ -388,6 +370,7 @@ class RelayServer:
     _server: Server | None
     _connections: set[RelayConnection]
     """Every accepted connection until it is lost (handshake or not)."""
+    turnstile: Turnstile = Turnstile()  # handshakes a few at a time (its own once bound)
 
     async def _bind(
         self,
@@ -400,13 +383,21 @@ class RelayServer:
         """Bind and start accepting, each connection a :class:`RelayConnection` subclass
         named ``name`` that tells this publisher; ``port`` is the real one afterwards."""
         conn_class = type(name, (RelayConnection,), {"relay_publisher": self})
+        turnstile = self.turnstile = Turnstile()
+
+        async def in_turn(conn: ServerConnection, request: Request) -> Response | None:
+            await turnstile.wait()  # a burst of handshakes goes on a few at a time
+            if conn.connection_lost_waiter.done():  # gone while it waited: take no slot
+                return response(503, "text/plain", b"")
+            return process_request(conn, request)
+
         self._server = await serve(
             handler,
             self.host,
             self.port,
             compression=None,
             subprotocols=subprotocols,
-            process_request=process_request,
+            process_request=in_turn,
             max_size=self.policy.max_message_bytes,
             write_limit=self.write_limit,
             ping_interval=self.ping_interval,
@@ -414,7 +405,9 @@ class RelayServer:
             close_timeout=self.close_timeout,
             ssl=self.ssl,
             create_connection=conn_class,
+            backlog=ACCEPT_BATCH,
         )
+        widen_queue(self._server.sockets)  # a burst waits in the kernel, not the loop
         self.port = int(self._server.sockets[0].getsockname()[1])
 
     def _netloc(self) -> str:
@@ -446,6 +439,7 @@ class RelayServer:
         grace when the peer does not take the close)."""
         for conn in list(self._connections):
             conn.abort_after(CLOSE_GRACE + 0.5)
+        self.turnstile.close()
         server = self._server
         if server is not None:
             server.close(close_connections=True)

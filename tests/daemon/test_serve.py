@@ -68,6 +68,34 @@ async def test_no_configuration_serves_the_simulated_performer() -> None:
     assert summary, relay.log
 
 
+def metric(text: str, name: str) -> float:
+    """The value of one sample in a Prometheus text exposition."""
+    for line in text.splitlines():
+        if line.startswith(name + " "):
+            return float(line.split()[-1])
+    raise AssertionError(f"{name} not in /metrics")
+
+
+async def test_the_daemon_keeps_start_up_out_of_the_collector_and_shows_its_pauses() -> None:
+    async with running_relay("--ws", "127.0.0.1:0") as relay:
+        await wait_healthy(relay.http)
+        async with connect(f"{relay.ws}/stream?bones=body", proxy=None) as ws:
+            for _ in range(60):  # half a second of frames: young collections happen
+                await asyncio.wait_for(ws.recv(), 10)
+        status, body = await get(f"{relay.http}/metrics")
+        assert status == 200
+        text = body.decode()
+        # the modules, classes and configuration of start-up: never traversed again
+        assert metric(text, "relay_gc_frozen_objects") > 10_000
+        assert metric(text, 'relay_gc_collections_total{generation="0"}') >= 1
+        longest = metric(text, 'relay_gc_pause_max_seconds{generation="0"}')
+        assert 0 < longest < 0.5
+        total = metric(text, 'relay_gc_pause_seconds_total{generation="0"}')
+        assert total >= longest
+        relay.signal(signal.SIGTERM)
+        assert await relay.wait() == 0
+
+
 async def test_relay_tap_prints_frames_from_the_relay() -> None:
     async with running_relay("--ws", "127.0.0.1:0") as relay:
         await wait_healthy(relay.http)
