@@ -92,11 +92,15 @@ def wire_of(raw: bytes) -> Wire:
 
 
 SUPERSEDE_AFTER = 6
-"""Frames of one avatar in one read from which all but the newest are not sent live
-(``Hub.publish``, ``live=False``): at 120 Hz the relay is then at least 40 ms behind its
-source, and doing every frame's work would keep it behind. Shorter hiccups (a time slice
-lost to another process, a garbage collection) still deliver every frame, a little late,
-the frames of one read written together (``Hub.batch``)."""
+"""Frames of one avatar in one read from which, when the read before was as full, all
+but the newest are not sent live (``Hub.publish``, ``live=False``): at 120 Hz the relay
+has then been at least 40 ms behind its source twice in a row, and doing every frame's
+work would keep it behind. One such read alone is a hiccup (a time slice lost to another
+process, a garbage collection, a burst of handshakes): its frames all go out, a little
+late, written together (``Hub.batch``), so that a moment's stall costs no frame."""
+SUPERSEDE_AT_ONCE = 30
+"""Frames of one avatar in one read that are superseded even after a read that was not
+behind (at 120 Hz, a quarter of a second: not a hiccup)."""
 
 
 @dataclass
@@ -162,6 +166,8 @@ class StreamFeeder:
         self.on_stream = on_stream
         self._stream: str | None = None
         self._sheds = bool(getattr(sink, "sheds_superseded", False))
+        self._behind = False
+        """The last read held ``SUPERSEDE_AFTER`` frames of an avatar or more."""
         self._batch = batch_of(sink)
         self.frames = 0
         """Frames this stream delivered (with its uptime, whether the session was healthy:
@@ -180,9 +186,11 @@ class StreamFeeder:
 
     def _superseding(self, events: list[Event]) -> dict[int, int] | None:
         """Per avatar, the position of its newest frame in ``events``, when one avatar has
-        at least ``SUPERSEDE_AFTER`` frames in this one read and the sink can skip the
-        older ones (the hub); else None (every frame is published live)."""
+        at least ``SUPERSEDE_AFTER`` frames in this read and in the one before (or
+        ``SUPERSEDE_AT_ONCE`` in this one) and the sink can skip the older ones (the
+        hub); else None (every frame is published live)."""
         if len(events) < SUPERSEDE_AFTER or not self._sheds:
+            self._behind = False
             return None
         count: dict[int, int] = {}
         newest: dict[int, int] = {}
@@ -191,6 +199,10 @@ class StreamFeeder:
                 avatar = ev.frame.avatar
                 count[avatar] = count.get(avatar, 0) + 1
                 newest[avatar] = i
+        most = max(count.values(), default=0)
+        was_behind, self._behind = self._behind, most >= SUPERSEDE_AFTER
+        if not self._behind or (not was_behind and most < SUPERSEDE_AT_ONCE):
+            return None  # a hiccup: every frame goes out
         behind = {a: i for a, i in newest.items() if count[a] >= SUPERSEDE_AFTER}
         return behind or None
 

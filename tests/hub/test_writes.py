@@ -168,16 +168,18 @@ def test_frames_held_before_a_skipped_one_still_reach_sequential_subscribers() -
     relay.read(1, avatars=(0, 1))
     chunk = make_frame(1, avatar=1, bones=21)[1]
     chunk += b"".join(make_frame(i, avatar=0, bones=21)[1] for i in range(1, 7))
+    # a read as full before it, of another avatar (left out below): this one is behind
+    relay.feed(b"".join(make_frame(i, avatar=2, bones=21)[1] for i in range(6)), 0)
     relay.feed(chunk, 6)
     relay.next = 7
     relay.read(1, avatars=(0, 1))
     order = [(0, 0), (1, 0), (1, 1), *((0, i) for i in range(1, 7)), (0, 7), (1, 7)]
-    seq = frames_of(sequential)
+    seq = [m for m in frames_of(sequential) if m["avatar"] != 2]
     assert [(m["avatar"], m["frame"]) for m in seq] == order
     for avatar, count in ((0, 8), (1, 3)):  # seq counts per avatar, with no gap
         assert [m["seq"] for m in seq if m["avatar"] == avatar] == list(range(count))
     assert all(m["dropped"] == 0 for m in seq)
-    got = frames_of(latest)
+    got = [m for m in frames_of(latest) if m["avatar"] != 2]
     assert [(m["avatar"], m["frame"], m["dropped"]) for m in got] == [
         (0, 0, 0),
         (1, 0, 0),
