@@ -24,7 +24,7 @@ class RenderCache:
     """What the hub made of one entry, by the ids the hub gives contracts and variants
     (never reused, so a stale key never matches)."""
 
-    __slots__ = ("converted", "framed", "kept", "payloads")
+    __slots__ = ("converted", "framed", "kept", "kept_bytes", "kept_renders", "payloads")
 
     def __init__(self) -> None:
         self.converted: dict[int, Converted] = {}
@@ -35,12 +35,33 @@ class RenderCache:
         """(variant id, framing key, source state) -> bytes ready to write"""
         self.kept = False
         """Rendered again for a catch-up after its window (the hub keeps a few)."""
+        self.kept_bytes = 0
+        """What its renders held when the hub last counted them (while ``kept``)."""
+        self.kept_renders = 0
+        """How many renders it held then (:meth:`renders`)."""
 
     def clear(self) -> None:
         self.converted.clear()
         self.payloads.clear()
         self.framed.clear()
         self.kept = False
+        self.kept_bytes = 0
+        self.kept_renders = 0
+
+    def renders(self) -> int:
+        """How many renders it holds: when that has not changed, neither has its size."""
+        return len(self.converted) + len(self.payloads) + len(self.framed)
+
+    def size(self) -> int:
+        """Bytes held by the renders (the converted arrays, payloads, framed bytes; a
+        framing that adds nothing keeps the payload's own bytes, counted once)."""
+        arrays = sum(
+            c.data.nbytes + (0 if c.euler is None else c.euler.nbytes)
+            for c in self.converted.values()
+        )
+        payloads = {id(p.data): len(p.data) for p in self.payloads.values()}
+        framed = {id(b): len(b) for b in self.framed.values()}
+        return arrays + sum((payloads | framed).values())
 
 
 @dataclass(slots=True, eq=False)

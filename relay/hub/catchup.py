@@ -9,10 +9,19 @@ All of this shares one budget of time per frame published (``budget``, measured)
 that joiners with a long preroll and slow sequential subscribers never take a frame
 interval from the live ones: a subscriber that finds the budget spent is *paced*, and
 its publisher is asked to go on after the next frame.
+
+After a frame only the first few paced subscribers go on (``RESUME_PER_FRAME``), in
+the order they were first paced: the budget serves one or two of them anyway, and
+waking every paced subscriber for every frame cost more than the budget itself (500
+joiners with a long preroll: every frame woke 400 tasks that found the budget spent,
+tens of milliseconds of the event loop per frame, taken from the live subscribers). So
+joiners are served in the order they came, each to its end, not all a little each.
 """
 
 from __future__ import annotations
 
+import heapq
+import itertools
 import logging
 import time
 from collections.abc import Callable
@@ -31,6 +40,8 @@ CATCH_UP_BUDGET = 0.002
 """Seconds of preroll and catch-up work per frame published (all subscribers together)."""
 CATCH_UP_CAP = 0.01
 """The most catch-up time that can build up while nobody needs it."""
+RESUME_PER_FRAME = 4
+"""Paced subscribers that go on after each frame (the first ones paced)."""
 
 
 class CatchUp:
@@ -57,7 +68,13 @@ class CatchUp:
         self._left = CATCH_UP_CAP
         """Catch-up time left (seconds); refilled by every frame published."""
         self._paced: dict[int, Subscriber] = {}
-        """Subscribers that stopped for the budget: resumed after the next frame."""
+        """Subscribers that stopped for the budget, waiting to go on."""
+        self._queue: list[tuple[int, int]] = []
+        """(order, subscriber id) of the paced ones, a heap: the first paced go on
+        first (ids no longer in ``_paced`` are skipped when they come up)."""
+        self._order: dict[int, int] = {}
+        """subscriber id -> when it was first paced, kept until it is back live."""
+        self._serial = itertools.count()
         self.paced = 0
         self._marks: dict[int, tuple[int, dict[int, int]]] = {}
         """ring slot -> (position, gate serial -> gate count if passed, else -1)."""
@@ -82,14 +99,17 @@ class CatchUp:
     def published(self) -> None:
         """A frame was published: more budget, and the paced ones go on."""
         self._left = min(CATCH_UP_CAP, self._left + self.budget)
-        if not self._paced:
-            return
-        paced = list(self._paced.values())
-        self._paced.clear()
-        for rec in paced:
+        self.variants.let_go_old(self.ring.first_position)
+        resumed = 0
+        queue = self._queue
+        while queue and resumed < RESUME_PER_FRAME:
+            rec = self._paced.pop(heapq.heappop(queue)[1], None)
+            if rec is None:
+                continue  # gone, or resumed another way
             rec.paced = False
             if rec.state is not CATCHING_UP:
                 continue
+            resumed += 1
             if rec.sink.catches_up:
                 self.request(rec)
             else:
@@ -113,6 +133,17 @@ class CatchUp:
 
     def forget(self, rec: Subscriber) -> None:
         self._paced.pop(rec.id, None)
+        self._order.pop(rec.id, None)
+
+    def _pace(self, rec: Subscriber) -> None:
+        """``rec`` found the budget spent: it waits its turn (the place it first had)."""
+        rec.paced = True
+        self.paced += 1
+        if rec.id in self._paced:
+            return
+        self._paced[rec.id] = rec
+        order = self._order.setdefault(rec.id, next(self._serial))
+        heapq.heappush(self._queue, (order, rec.id))
 
     def catch_up(self, rec: Subscriber, limit: int = 256) -> bool:
         """Write a behind subscriber's backlog from the ring while its transport takes it,
@@ -124,6 +155,10 @@ class CatchUp:
         ring = self.ring
         state_now = self._state().value
         written = 0
+        # the budget pays for the whole walk (the ring, the gate marks, the render, the
+        # write), not only the render and the write: for joiners of a shared contract
+        # the renders are kept, and the rest of the walk is most of the cost
+        mark = self._perf()
         while True:
             # What the ring overwrote is counted by the gate counts below.
             rec.cursor = max(rec.cursor, ring.first_position)
@@ -133,10 +168,8 @@ class CatchUp:
             if written >= limit:
                 return False
             if self._left <= 0.0:
-                # the budget of this frame interval is spent: go on after the next frame
-                self._paced[rec.id] = rec
-                rec.paced = True
-                self.paced += 1
+                # the budget of this frame interval is spent: go on after a next frame
+                self._pace(rec)
                 return False
             entry = ring.get(rec.cursor)
             if entry is None:  # pragma: no cover - positions in range are held
@@ -162,20 +195,21 @@ class CatchUp:
             if not self._write(rec, entry, cum, state_now):
                 return True  # its variant cannot be rendered: closed
             written += 1
+            now = self._perf()
+            self._left -= now - mark
+            mark = now
 
     def _write(self, rec: Subscriber, entry: Entry, cum: int | None, state_now: str) -> bool:
         """Write ``entry`` to ``rec``; False when its variant could not be rendered."""
         last = rec.last_cum
         dropped = max(0, cum - last - 1) if (cum is not None and last is not None) else 0
         state = state_now if state_now != "live" else entry.state.value
-        started = self._perf()
         try:
             data = self.variants.framed(entry, rec.group, state, dropped)
         except Exception as exc:
             self.writes.render_failed(rec.group, exc)
             return False
         rec.write(data)
-        self._left -= self._perf() - started
         if entry.position < self.ring.next_position - self.variants.cache_frames:
             self.variants.keep_old(entry)
         rec.sent_extra += 1
@@ -190,6 +224,7 @@ class CatchUp:
         return True
 
     def _caught_up(self, rec: Subscriber, gate: Gate) -> None:
+        self._order.pop(rec.id, None)
         leave(rec)
         if rec.last_cum is not None and rec.last_cum < gate.cum:
             enter(rec, SKIPPING)  # the next frame reports what was lost

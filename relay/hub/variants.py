@@ -38,8 +38,8 @@ is refused."""
 CONVERTED = ("json", "msgpack", "osc")
 """Formats rendered from the frame in the variant's contract (the others: from the
 frame as the source sent it)."""
-OLD_RENDERS = 64
-"""Entries outside the cache window whose catch-up renders are kept (:meth:`keep_old`)."""
+OLD_RENDER_BYTES = 32 << 20
+"""Bytes of catch-up renders kept for entries outside the cache window (:meth:`keep_old`)."""
 
 
 class Reservation:
@@ -92,6 +92,8 @@ class Variants:
         self._cost: dict[int, float] = {}
         """Seconds one render of a variant takes (a running average), by variant id."""
         self._old: deque[Entry] = deque()
+        self.old_bytes = 0
+        """Bytes held by the renders of the entries in ``_old``."""
         self.encodes: Counter[str] = Counter()
         """Payload renderings by format (one per entry and variant)."""
         self.conversions = 0
@@ -291,12 +293,32 @@ class Variants:
 
     def keep_old(self, entry: Entry) -> None:
         """An entry older than the cache window was rendered for a catch-up: its bytes
-        stay for the subscribers catching up beside it (joiners move through the ring
-        together), but only for the last ``OLD_RENDERS`` such entries, so that a flood
-        of prerolls cannot fill memory with renders of the whole ring."""
-        if entry.cache.kept:
-            return
-        entry.cache.kept = True
-        self._old.append(entry)
-        if len(self._old) > OLD_RENDERS:
-            self._old.popleft().cache.clear()
+        stay for the subscribers catching up after it (joiners of one contract walk the
+        same stretch of the ring, one after the other), but only up to
+        ``OLD_RENDER_BYTES`` in all, the oldest let go first, so that a flood of
+        prerolls cannot fill memory with renders of the whole ring."""
+        cache = entry.cache
+        if not cache.kept:
+            cache.kept = True
+            self._old.append(entry)
+        renders = cache.renders()
+        if renders == cache.kept_renders:
+            return  # another joiner walking renders already counted
+        cache.kept_renders = renders
+        size = cache.size()
+        self.old_bytes += size - cache.kept_bytes
+        cache.kept_bytes = size
+        while self.old_bytes > OLD_RENDER_BYTES and len(self._old) > 1:
+            self._let_go_oldest()
+
+    def let_go_old(self, first_position: int) -> None:
+        """The kept renders of entries the ring no longer holds: nobody can walk them
+        again (called for every frame published; most often there are none)."""
+        old = self._old
+        while old and old[0].position < first_position:
+            self._let_go_oldest()
+
+    def _let_go_oldest(self) -> None:
+        gone = self._old.popleft().cache
+        self.old_bytes -= gone.kept_bytes
+        gone.clear()
