@@ -41,7 +41,7 @@ const st = {
   connectionDetail: {},
   drops: 0,
   seqWindow: new Map(), // avatar -> [{t, seq}] (relay time)
-  recv: [], // local receipt times, last WINDOW_S
+  recv: [], // {at, t}: local receipt time and the frame's relay time, last WINDOW_S
   latency: [], // {at, value} seconds
   stateHistory: [],
   reconnects: 0,
@@ -151,8 +151,8 @@ function onViewFrame(frame, now) {
   }
   w.push({ t: Number(frame.t), seq: Number(frame.seq) });
   while (w.length > 2 && w[w.length - 1].t - w[0].t > WINDOW_S) w.shift();
-  st.recv.push(now);
-  while (st.recv.length && now - st.recv[0] > WINDOW_S) st.recv.shift();
+  st.recv.push({ at: now, t: Number(frame.t) });
+  while (st.recv.length && now - st.recv[0].at > WINDOW_S) st.recv.shift();
   const offset = viewSocket.clock.offset;
   if (offset !== null && Number.isFinite(Number(frame.t))) {
     st.latency.push({ at: now, value: now - offset - Number(frame.t) });
@@ -243,10 +243,15 @@ function rateIn(avatar) {
   return dt > 0 ? (w[w.length - 1].seq - w[0].seq) / dt : null;
 }
 
+// Messages a second, by the relay's time of the frames received in the last WINDOW_S: a
+// page whose main thread was held up (loading, drawing) handles a backlog of messages at
+// once, and a count of receipts in the last second would then read double.
 function rateOut() {
   const now = Date.now() / 1000;
-  const recent = st.recv.filter((t) => now - t <= 1.0);
-  return recent.length;
+  const recent = st.recv.filter((r) => now - r.at <= WINDOW_S && Number.isFinite(r.t));
+  if (recent.length < 2) return recent.length;
+  const span = Math.max(...recent.map((r) => r.t)) - Math.min(...recent.map((r) => r.t));
+  return span > 0 ? Math.round((recent.length - 1) / span) : recent.length;
 }
 
 function latencyMedian() {
