@@ -13,7 +13,8 @@ wire's. This scenario measures it the way a user would check it:
   per variant, the bytes the relay sent that variant: :mod:`benchmarks.templates` learns
   them from a relay on the same source before the first point), and, as information,
   ``relay-first`` (``RELAY_RENDER_ORDER=first``: every variant rendered before the first
-  write);
+  write) and, with ``$RELAY_BENCH_BASELINE`` set, ``relay-baseline`` (an earlier commit's
+  relay in its own checkout);
 - N = 250, 500 and 1,000; at each N the targets take turns (A B C A B C ...) for 3
   rounds of a 20 s window each (``--quick``: N of 12 and 24, one round of 2 s);
 - per target and N, the medians over the rounds of: the JSON subscribers' latency p50 and
@@ -63,7 +64,7 @@ WINDOW = 20.0
 WARMUP = 2.0
 GRACE = 1.0
 REPEATS = 3
-TARGETS = ("relay", "wirelimit-c", "relay-first")
+TARGETS = ("relay", "wirelimit-c", "relay-first", "relay-baseline")
 LIMIT = "wirelimit-c"
 RENDER_ORDER = "RELAY_RENDER_ORDER"
 P99_BOUNDS = {250: 1.5, 500: 1.5, 1000: 1.2}
@@ -153,6 +154,10 @@ def make_targets(
             targets[name] = relay
         elif name == "relay-first":
             targets[name] = Target(name, fanout.relay_command, ("ws",), {RENDER_ORDER: "first"})
+        elif name == "relay-baseline":  # only with $RELAY_BENCH_BASELINE
+            baseline = fanout.baseline_target()
+            if baseline is not None:
+                targets[name] = baseline
         elif name == LIMIT:
             limit = wirelimit_target(templates.write_manifest(learned, fanout.WORK / "build"))
             if limit is None:

@@ -293,6 +293,8 @@ def run_round(
         source.stop(5)
     if isinstance(source, Simulator):
         row["simulator"] = source.summary()
+    else:  # a hostile upstream keeps no schedule to measure from
+        row["source_p99_ms"] = row["source_max_ms"] = None
     row["relay_exit"] = code
     row["tracebacks"] = relay.tracebacks()
     if code != 0 or row["tracebacks"]:
@@ -316,6 +318,8 @@ def _row(ctx: Ctx, before: Reading, end: Reading, after: Reading) -> dict[str, A
         "p99_ms": summary.get("p99_ms"),
         "p999_ms": summary.get("p999_ms"),
         "max_ms": summary.get("max_ms"),
+        "source_p99_ms": summary.get("source_p99_ms"),
+        "source_max_ms": summary.get("source_max_ms"),
         "honest_closed": summary.get("closed"),
         "honest_first_closed": summary.get("first_closed"),
         "honest_bad": summary.get("bad"),

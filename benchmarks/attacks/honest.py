@@ -72,6 +72,9 @@ class Subscriber:
         self.hello = False
         self.frames = array("q")
         self.latencies = array("d")
+        self.stamps = array("d")
+        """The relay's ``t`` of each frame kept (its arrival at the relay)."""
+        self.receipts = array("d")
         self.states: set[str] = set()
         self.status_messages = 0
         self.dropped = 0
@@ -169,6 +172,8 @@ class Subscriber:
         if window.counts(index):
             self.frames.append(index)
             self.latencies.append(now - t)
+            self.stamps.append(t)
+            self.receipts.append(now)
             self.dropped += dropped
 
     def summary(self, lo: int, hi: int) -> dict[str, object]:
@@ -244,11 +249,28 @@ def _ms(x: float | None) -> float | None:
     return None if x is None else round(1000.0 * x, 3)
 
 
-def summarise(subs: list[Subscriber], window: Window) -> dict[str, object]:
+def from_schedule(subs: list[Subscriber], rate: float) -> list[float]:
+    """Each frame's latency since the source sent it, sorted: receipt minus its place on
+    the source's schedule (the simulator sends frame ``i`` at ``T0 + i / rate``, paced
+    by absolute time). ``T0`` is the earliest the relay's arrival stamps allow, so these
+    include what the relay's own ``t`` cannot show: the time a frame waited in the
+    relay's socket while the relay was busy (they also include the source's own
+    lateness, so they can only overstate)."""
+    starts = [t - i / rate for s in subs for i, t in zip(s.frames, s.stamps, strict=True)]
+    if not starts:
+        return []
+    t0 = min(starts)
+    return sorted(
+        now - (t0 + i / rate) for s in subs for i, now in zip(s.frames, s.receipts, strict=True)
+    )
+
+
+def summarise(subs: list[Subscriber], window: Window, rate: float) -> dict[str, object]:
     lo = window.lo if window.lo is not None else 0
     hi = window.hi if window.hi is not None else -1
     per = [s.summary(lo, hi) for s in subs]
     lat = sorted(x for s in subs for x in s.latencies)
+    sched = from_schedule(subs, rate)
     delivered = [p["delivered"] for p in per if isinstance(p["delivered"], float)]
     seconds = window.t_stop - window.t_mark
     return {
@@ -267,6 +289,9 @@ def summarise(subs: list[Subscriber], window: Window) -> dict[str, object]:
         "p99_ms": _ms(percentile(lat, 0.99)),
         "p999_ms": _ms(percentile(lat, 0.999)),
         "max_ms": _ms(lat[-1] if lat else None),
+        "source_p50_ms": _ms(percentile(sched, 0.50)),
+        "source_p99_ms": _ms(percentile(sched, 0.99)),
+        "source_max_ms": _ms(sched[-1] if sched else None),
         "subscribers": per,
     }
 
@@ -317,7 +342,7 @@ def main(args: argparse.Namespace) -> None:
             failures.append(f"{type(exc).__name__}: {exc}")
     print(f"ready {len(subs)} {len(failures)} {json.dumps(failures[:1])}", flush=True)
     serve(subs, window, args.grace)
-    print(json.dumps(summarise(subs, window)), flush=True)
+    print(json.dumps(summarise(subs, window, args.rate)), flush=True)
     for sub in subs:
         with contextlib.suppress(OSError):
             sub.sock.send(wire.masked(0x8, (1000).to_bytes(2, "big")))
@@ -331,6 +356,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--addresses", default=",".join(wire.HONEST_ADDRESSES))
     p.add_argument("--token", default=None)
     p.add_argument("--grace", type=float, default=0.5)
+    p.add_argument("--rate", type=float, default=120.0, help="the source's frame rate")
     return p.parse_args(argv)
 
 

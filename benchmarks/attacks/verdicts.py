@@ -68,7 +68,15 @@ def merge(rounds: list[dict[str, Any]]) -> dict[str, Any]:
     row["relay_alive"] = all(r["relay_alive"] for r in rounds)
     row["relay_exit"] = next((r["relay_exit"] for r in rounds if r["relay_exit"] != 0), 0)
     row["honest_closed"] = max(int(r["honest_closed"] or 0) for r in rounds)
-    keep = ("delivered_pct", "p50_ms", "p99_ms", "rss_start_mb", "rss_peak_mb", "tracebacks")
+    keep = (
+        "delivered_pct",
+        "p50_ms",
+        "p99_ms",
+        "source_p99_ms",
+        "rss_start_mb",
+        "rss_peak_mb",
+        "tracebacks",
+    )
     row["rounds"] = [{k: r.get(k) for k in keep} for r in rounds]
     return row
 
