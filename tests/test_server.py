@@ -480,18 +480,27 @@ async def test_a_burst_of_connections_waits_in_the_kernel_not_in_the_event_loop(
         assert len(sockets) == 2
         # asyncio accepts a few per pass (the servers' backlog); the kernel holds the rest
         assert [listen_queue(s) for s in sockets] == [LISTEN_QUEUE, LISTEN_QUEUE]
-        answered = await asyncio.to_thread(burst_then_ask, relay.ws.port, 300, 5)
-        assert answered == 5  # every one accepted and answered, none turned away
+        # 300 at once from three addresses, each within its pending bound: every one is
+        # accepted and answered, none lost or turned away
+        answered = await asyncio.to_thread(burst_then_ask, relay.ws.port, 100, PEERS)
+        assert answered == 300
 
 
-def burst_then_ask(port: int, burst: int, asked: int) -> int:
-    """Open ``burst`` connections at once, then ask ``/healthz`` on the first ``asked``;
-    how many got 200 (blocking: run it in a thread)."""
-    conns = [socket.create_connection(("127.0.0.1", port), timeout=10) for _ in range(burst)]
+PEERS = ("127.0.0.1", "127.0.0.2", "127.0.0.3")
+
+
+def burst_then_ask(port: int, each: int, peers: tuple[str, ...]) -> int:
+    """Open ``each`` connections from every address in ``peers``, all before any asks,
+    then ask ``/healthz`` on every one; how many got 200 (blocking: run it in a thread)."""
+    conns = [
+        socket.create_connection(("127.0.0.1", port), timeout=10, source_address=(peer, 0))
+        for _ in range(each)
+        for peer in peers
+    ]
     try:
-        for c in conns[:asked]:
+        for c in conns:
             c.sendall(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
-        return sum(c.recv(100).startswith(b"HTTP/1.1 200") for c in conns[:asked])
+        return sum(c.recv(100).startswith(b"HTTP/1.1 200") for c in conns)
     finally:
         for c in conns:
             c.close()

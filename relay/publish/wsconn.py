@@ -370,7 +370,8 @@ class RelayServer:
     _server: Server | None
     _connections: set[RelayConnection]
     """Every accepted connection until it is lost (handshake or not)."""
-    turnstile: Turnstile = Turnstile()  # handshakes a few at a time (its own once bound)
+    turnstile: Turnstile | None = None
+    """Lets handshakes through a few at a time; made by :meth:`_bind`, one per server."""
 
     async def _bind(
         self,
@@ -439,7 +440,8 @@ class RelayServer:
         grace when the peer does not take the close)."""
         for conn in list(self._connections):
             conn.abort_after(CLOSE_GRACE + 0.5)
-        self.turnstile.close()
+        if self.turnstile is not None:
+            self.turnstile.close()
         server = self._server
         if server is not None:
             server.close(close_connections=True)
