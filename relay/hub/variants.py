@@ -18,9 +18,10 @@ can add to each frame.
 
 from __future__ import annotations
 
+import heapq
 import itertools
 import time
-from collections import Counter, deque
+from collections import Counter
 from collections.abc import Callable
 
 from relay import formats
@@ -91,7 +92,10 @@ class Variants:
         templates and converters)."""
         self._cost: dict[int, float] = {}
         """Seconds one render of a variant takes (a running average), by variant id."""
-        self._old: deque[Entry] = deque()
+        self._old: list[tuple[int, Entry]] = []
+        """(ring position, entry) of the entries whose catch-up renders are kept, a heap:
+        the oldest position first, whichever joiner rendered it (a joiner that walks
+        from further back keeps older entries after newer ones)."""
         self.old_bytes = 0
         """Bytes held by the renders of the entries in ``_old``."""
         self.encodes: Counter[str] = Counter()
@@ -300,7 +304,7 @@ class Variants:
         cache = entry.cache
         if not cache.kept:
             cache.kept = True
-            self._old.append(entry)
+            heapq.heappush(self._old, (entry.position, entry))
         renders = cache.renders()
         if renders == cache.kept_renders:
             return  # another joiner walking renders already counted
@@ -315,10 +319,10 @@ class Variants:
         """The kept renders of entries the ring no longer holds: nobody can walk them
         again (called for every frame published; most often there are none)."""
         old = self._old
-        while old and old[0].position < first_position:
+        while old and old[0][0] < first_position:
             self._let_go_oldest()
 
     def _let_go_oldest(self) -> None:
-        gone = self._old.popleft().cache
+        gone = heapq.heappop(self._old)[1].cache
         self.old_bytes -= gone.kept_bytes
         gone.clear()

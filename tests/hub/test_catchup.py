@@ -231,3 +231,21 @@ def test_renders_kept_for_joiners_go_with_the_frames_the_ring_lets_go() -> None:
         publish_at(hub, clock, i)
     assert hub.variants.old_bytes == 0
     assert all(e.cache.size() == 0 and not e.cache.kept for e in kept)
+
+
+def test_renders_kept_for_a_joiner_from_further_back_go_when_the_ring_lets_them_go() -> None:
+    clock = Clock()
+    hub = Hub(Ring(max_frames=128), clock=clock, perf=Ticks(0.0))
+    for i in range(128):
+        publish_at(hub, clock, i)
+    window = hub.variants.cache_frames
+    near = 128 - window - 30
+    _joiner_encodes(hub, 128 - near)  # keeps the renders of positions near..
+    _joiner_encodes(hub, 120)  # from further back: keeps older ones, after those
+    kept = [e for p in range(128) if (e := hub.ring.get(p)) is not None and e.cache.kept]
+    assert min(e.position for e in kept) < near // 2 < near <= max(e.position for e in kept)
+    for i in range(128, 128 + near):  # the ring lets go of every position below near
+        publish_at(hub, clock, i)
+    assert all(e.cache.size() == 0 and not e.cache.kept for e in kept if e.position < near)
+    assert all(e.cache.kept for e in kept if e.position >= near)
+    assert hub.variants.old_bytes == sum(e.cache.kept_bytes for e in kept)
