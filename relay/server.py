@@ -49,6 +49,7 @@ from relay.errors import SubscriptionError
 from relay.gcpolicy import settle
 from relay.hub import Hub
 from relay.lifecycle import EXIT_FAILURE, EXIT_OK, EXIT_USAGE, Lifecycle, Phase, periodic
+from relay.loopwatch import BUSY
 from relay.publish.tcp import TcpPublisher
 from relay.publish.websocket import WebSocketPublisher
 from relay.reload import Reloader, toggle_debug
@@ -230,6 +231,7 @@ class Relay:
             logger.error("cannot start: %s", exc)
             return EXIT_USAGE
         settle()  # what start-up made is never traversed by a collection again
+        BUSY.reset()  # the loop's busy stretches from here on, start-up's left out
         return await self.serve()
 
     async def __aenter__(self) -> Relay:

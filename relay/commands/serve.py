@@ -26,6 +26,7 @@ from relay.config import (
 from relay.errors import ConfigError
 from relay.lifecycle import EXIT_USAGE
 from relay.logs import configure_logging
+from relay.loopwatch import new_loop
 from relay.security import AccessPolicy, ssl_context_for
 from relay.server import Relay, ServeSettings, TcpListen
 
@@ -218,4 +219,6 @@ def run(args: argparse.Namespace) -> int:
     def load() -> Settings:
         return resolve_args(args)[0]
 
-    return asyncio.run(Relay(settings, config=config, load=load).run())
+    # its selector counts how long the loop goes without reading its sockets (/metrics)
+    with asyncio.Runner(loop_factory=new_loop) as runner:
+        return runner.run(Relay(settings, config=config, load=load).run())

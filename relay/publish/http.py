@@ -35,7 +35,14 @@ from websockets.http11 import Response
 from relay.errors import Refusal
 from relay.gcpolicy import watch
 from relay.hub import Hub
-from relay.publish.metrics import AccessCollector, GcCollector, HubCollector, OutputCollector
+from relay.loopwatch import BUSY
+from relay.publish.metrics import (
+    AccessCollector,
+    GcCollector,
+    HubCollector,
+    LoopCollector,
+    OutputCollector,
+)
 
 __all__ = [
     "DEFAULT_STATIC",
@@ -103,6 +110,7 @@ class HttpRoutes:
         self.registry = CollectorRegistry(auto_describe=False)
         self.registry.register(HubCollector(hub))
         self.registry.register(GcCollector(watch(), gc.get_freeze_count))
+        self.registry.register(LoopCollector(BUSY))
 
     def handle(self, raw_path: str, token: str | None = None) -> Reply:
         """The reply to a GET of ``raw_path``; ``token``: from the request's

@@ -2,8 +2,8 @@
 that read a component's statistics at each scrape.
 
 The hub's (:class:`HubCollector`, registered by relay.publish.http's routes, with the
-garbage collector's, :class:`GcCollector`), the access
-policy's (:class:`AccessCollector`), the push outputs' (:class:`OutputCollector`) and
+garbage collector's, :class:`GcCollector`, and the event loop's, :class:`LoopCollector`),
+the access policy's (:class:`AccessCollector`), the push outputs' (:class:`OutputCollector`) and
 NATS's (:class:`NatsCollector`); each is registered on the HTTP routes' registry
 (``routes.registry.register(...)``).
 """
@@ -20,6 +20,7 @@ from prometheus_client.core import (
 )
 
 from relay.gcpolicy import Pauses
+from relay.loopwatch import Busy
 
 if TYPE_CHECKING:
     from relay.hub import Hub
@@ -59,6 +60,31 @@ class GcCollector:
             "relay_gc_frozen_objects",
             "Objects of start-up moved out of the collector's reach (gc.freeze)",
             value=self.frozen(),
+        )
+
+
+class LoopCollector:
+    """Prometheus metrics of the event loop's busy stretches (relay.loopwatch): how long
+    a frame the source sent can wait in the kernel before the relay reads it. Nothing is
+    exported when the loop is not watched (a relay run inside another program)."""
+
+    def __init__(self, busy: Busy) -> None:
+        self.busy = busy
+
+    def collect(self) -> Iterator[Any]:
+        b = self.busy
+        if not b.watched:
+            return
+        yield HistogramMetricFamily(
+            "relay_loop_busy_seconds",
+            "Time the event loop ran between two looks at its sockets",
+            buckets=b.cumulative(),
+            sum_value=b.total,
+        )
+        yield GaugeMetricFamily(
+            "relay_loop_busy_max_seconds",
+            "The longest such stretch since start (start-up left out)",
+            value=b.longest,
         )
 
 

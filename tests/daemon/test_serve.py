@@ -76,7 +76,7 @@ def metric(text: str, name: str) -> float:
     raise AssertionError(f"{name} not in /metrics")
 
 
-async def test_the_daemon_keeps_start_up_out_of_the_collector_and_shows_its_pauses() -> None:
+async def test_the_daemon_shows_its_collector_pauses_and_its_loops_busy_stretches() -> None:
     async with running_relay("--ws", "127.0.0.1:0") as relay:
         await wait_healthy(relay.http)
         async with connect(f"{relay.ws}/stream?bones=body", proxy=None) as ws:
@@ -92,6 +92,12 @@ async def test_the_daemon_keeps_start_up_out_of_the_collector_and_shows_its_paus
         assert 0 < longest < 0.5
         total = metric(text, 'relay_gc_pause_seconds_total{generation="0"}')
         assert total >= longest
+        # the daemon's loop is watched: its busy stretches, start-up's left out
+        stretches = metric(text, "relay_loop_busy_seconds_count")
+        assert stretches >= 60  # at least a look at the sockets per frame
+        assert metric(text, 'relay_loop_busy_seconds_bucket{le="+Inf"}') == stretches
+        assert 0 < metric(text, "relay_loop_busy_max_seconds") < 2.0
+        assert metric(text, "relay_loop_busy_seconds_sum") > 0
         relay.signal(signal.SIGTERM)
         assert await relay.wait() == 0
 
