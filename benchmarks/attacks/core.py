@@ -37,6 +37,7 @@ from benchmarks.attacks.procs import (
     RssSampler,
     Simulator,
     Upstream,
+    loop_busy_in_metrics,
     raise_nofile,
     refused_in_metrics,
     runqueue_wait_s,
@@ -240,6 +241,8 @@ class Reading:
 
     status: dict[str, Any]
     refused_metrics: dict[str, int]
+    loop_busy: dict[str, float]
+    """``relay_loop_busy_seconds``: cumulative counts by ``le``, and ``sum``."""
     cpu: float
     wait: float
     t: float
@@ -248,9 +251,16 @@ class Reading:
     @classmethod
     def of(cls, relay: RelayProc, probe: Probe, status: dict[str, Any] | None = None) -> Reading:
         status = status if status is not None else probe.status()
-        metrics = refused_in_metrics(probe.metrics())
-        return cls(status, metrics, relay.cpu_seconds(), runqueue_wait_s(relay.pid),
-                   time.monotonic(), os.getloadavg()[0])  # fmt: skip
+        text = probe.metrics()
+        return cls(
+            status,
+            refused_in_metrics(text),
+            loop_busy_in_metrics(text),
+            relay.cpu_seconds(),
+            runqueue_wait_s(relay.pid),
+            time.monotonic(),
+            os.getloadavg()[0],
+        )
 
 
 def run_round(
@@ -328,6 +338,7 @@ def _row(ctx: Ctx, before: Reading, end: Reading, after: Reading) -> dict[str, A
         "window_s": round(seconds, 1),
         "relay_cpu_pct": round(100.0 * (end.cpu - before.cpu) / seconds, 1),
         "relay_cpu_wait_pct": round(100.0 * (end.wait - before.wait) / seconds, 1),
+        **loop_held(before.loop_busy, end.loop_busy, seconds),
         "refused": _delta(_refused(after.status), _refused(before.status)),
         "refused_metrics": _delta(after.refused_metrics, before.refused_metrics),
         "held_after": {
@@ -341,6 +352,23 @@ def _row(ctx: Ctx, before: Reading, end: Reading, after: Reading) -> dict[str, A
         - int(before.status.get("stalled_closed", 0)),
         "load_avg": [round(before.load, 2), round(end.load, 2)],
         "figures": ctx.figures,
+    }
+
+
+def loop_held(before: dict[str, float], end: dict[str, float], seconds: float) -> dict[str, Any]:
+    """In the honest window: the share of time the relay's event loop was busy, and how
+    often it went 5 and 10 ms without looking at its sockets (a frame sent then waits
+    in the kernel for the rest of the stretch). None when the relay exports no figures."""
+    if "+Inf" not in before or "+Inf" not in end:
+        return {"loop_busy_pct": None, "loop_held_5ms": None, "loop_held_10ms": None}
+
+    def over(le: str) -> int:
+        return int((end["+Inf"] - end[le]) - (before["+Inf"] - before[le]))
+
+    return {
+        "loop_busy_pct": round(100.0 * (end["sum"] - before["sum"]) / seconds, 1),
+        "loop_held_5ms": over("0.005"),
+        "loop_held_10ms": over("0.01"),
     }
 
 

@@ -293,6 +293,19 @@ def refused_in_metrics(text: str) -> dict[str, int]:
     return {m[1]: int(float(m[2])) for m in _REFUSED.finditer(text)}
 
 
+_LOOP_BUCKET = re.compile(r'^relay_loop_busy_seconds_bucket\{le="([^"]+)"\} ([0-9.e+-]+)$', re.M)
+
+
+def loop_busy_in_metrics(text: str) -> dict[str, float]:
+    """The relay's ``relay_loop_busy_seconds`` histogram: cumulative counts by ``le``,
+    and ``sum`` (empty when the relay does not export it)."""
+    out = {m[1]: float(m[2]) for m in _LOOP_BUCKET.finditer(text)}
+    total = metric(text, "relay_loop_busy_seconds_sum")
+    if total is not None:
+        out["sum"] = total
+    return out
+
+
 def metric(text: str, name: str) -> float | None:
     m = re.search(rf"^{re.escape(name)} ([0-9.e+-]+)$", text, re.M)
     return float(m[1]) if m else None

@@ -18,6 +18,7 @@ COLUMNS = (
     "honest delivered %",
     "p50 / p99 ms",
     "p99 since sent ms",
+    "loop held > 10 ms",
     "RSS start / peak MB",
     "refused by reason",
     "held after (conn/pend/subs)",
@@ -42,9 +43,9 @@ def refused_text(row: dict[str, Any]) -> str:
 
 def cells(row: dict[str, Any]) -> list[str]:
     if "error" in row:
-        return [row["scenario"], "-", "-", "-", "-", "-", "-", "-", f"FAIL ({row['error'][:60]})"]
+        return [row["scenario"], *["-"] * (len(COLUMNS) - 2), f"FAIL ({row['error'][:60]})"]
     if row["scenario"] == "whole-run":
-        return ["whole run", "", "", "", "", "", "", str(row["tracebacks"]), row["verdict"]]
+        return ["whole run", *[""] * (len(COLUMNS) - 3), str(row["tracebacks"]), row["verdict"]]
     held = row["held_after"]
     failed = [c["check"] for c in row["checks"] if not c["ok"]]
     verdict = row["verdict"] + (f": {'; '.join(failed)}" if failed else "")
@@ -53,6 +54,7 @@ def cells(row: dict[str, Any]) -> list[str]:
         _num(row["delivered_pct"], "{:.2f}"),
         f"{_num(row['p50_ms'], '{:.1f}')} / {_num(row['p99_ms'], '{:.1f}')}",
         _num(row.get("source_p99_ms"), "{:.1f}"),
+        _num(row.get("loop_held_10ms"), "{:.0f}"),
         f"{row['rss_start_mb']:.0f} / {row['rss_peak_mb']:.0f}",
         refused_text(row),
         f"{held['connections']}/{held['pending']}/{held.get('subscribers', 0)}",
@@ -150,7 +152,8 @@ METHOD = {
     "minus the relay's t (its arrival at the relay); 'since sent' = receipt minus the "
     "frame's place on the simulator's 120 Hz schedule, which also counts the time a frame "
     "waited in the relay's socket while the relay was busy (and the simulator's own "
-    "lateness)",
+    "lateness); 'loop held > 10 ms' = how often in the window the relay's event loop ran "
+    "10 ms or more without looking at its sockets (relay_loop_busy_seconds in /metrics)",
     "priorities": "relay, source and honest subscribers at nice {nice} (as on machines of "
     "their own), the attacker and hostile upstreams at 0; the relay's CPU and its wait "
     "for a CPU are in every row",

@@ -73,6 +73,7 @@ def merge(rounds: list[dict[str, Any]]) -> dict[str, Any]:
         "p50_ms",
         "p99_ms",
         "source_p99_ms",
+        "loop_held_10ms",
         "rss_start_mb",
         "rss_peak_mb",
         "tracebacks",
