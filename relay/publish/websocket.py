@@ -292,8 +292,6 @@ class WebSocketPublisher(RelayServer):
             if handle is not None:
                 self.hub.unsubscribe(handle)
             conn.release_slots()
-            sink.detach()
-            conn.untrace()
             self.connections -= 1
 
     async def _read(self, conn: ServerConnection, sink: WebSocketSink) -> None:

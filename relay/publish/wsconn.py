@@ -82,6 +82,9 @@ class WriteFlag(Protocol):
     ok: bool
     direct_path: DirectPath | None
 
+    def detach(self) -> None:
+        """The connection has ended: write nowhere, hold no reference to itself."""
+
 
 class RelayConnection(ServerConnection, ReadInto):
     """A ServerConnection that holds its slot, bounds its reading and keeps its sink's
@@ -300,7 +303,9 @@ class RelayConnection(ServerConnection, ReadInto):
         # in proportion to every connection that ended since the last one (a flood of
         # refused handshakes: tens of milliseconds, frames superseded for everyone)
         self.recv_messages.pause = self.recv_messages.resume = nothing
-        self.relay_sink = None
+        if self.relay_sink is not None:
+            self.relay_sink.detach()  # both publishers' sinks: its direct path held it
+            self.relay_sink = None
         let_go(self.transport)
         self.untrace()
 

@@ -49,6 +49,7 @@ async def relay() -> AsyncIterator[Relay]:
         tcp=(TcpListen("127.0.0.1", 0),),
         grace_period=2.0,
         max_variants=2,
+        foxglove=("127.0.0.1", 0),
     )
     async with Relay(settings, handle_signals=False) as relay:
         yield relay
@@ -156,6 +157,22 @@ async def tcp_subscriber(port: int, line: bytes, leave: str) -> None:
         sock.close()
 
 
+async def foxglove_client(relay: Relay, leave: str) -> None:
+    """A Foxglove client: the handshake with its subprotocol, the server's serverInfo
+    and advertise read, then gone."""
+    foxglove = relay._built().foxglove
+    assert foxglove is not None
+    sock = await raw_connect(foxglove.port)
+    extra = "Sec-WebSocket-Protocol: foxglove.websocket.v1\r\n"
+    await asyncio.get_running_loop().sock_sendall(sock, handshake("/", extra=extra))
+    answer = await read_some(sock)
+    assert answer.startswith(b"HTTP/1.1 101"), answer[:120]
+    if leave == "rst":
+        rst_close(sock)
+    else:
+        sock.close()
+
+
 Peer = Callable[[Relay], Awaitable[None]]
 PEERS: dict[str, Peer] = {
     "ws subscriber, close frame": lambda r: subscribed_then(r.ws.port, "close-frame"),
@@ -175,6 +192,8 @@ PEERS: dict[str, Peer] = {
     "tcp subscriber, FIN": lambda r: tcp_subscriber(r.tcp[0].port, b"format=json\n", "fin"),
     "tcp subscriber, RST": lambda r: tcp_subscriber(r.tcp[0].port, b"format=json\n", "rst"),
     "tcp bad options": lambda r: tcp_subscriber(r.tcp[0].port, b"format=nope\n", "fin"),
+    "foxglove client, FIN": lambda r: foxglove_client(r, "fin"),
+    "foxglove client, RST": lambda r: foxglove_client(r, "rst"),
 }
 
 
